@@ -1,0 +1,309 @@
+"""One frozen, validated parameter object per stage, with defaults from the paper.
+
+Every stage function takes its parameters as one of these dataclasses
+(keyword-only), never as positional lists. ``from_dict`` rejects unknown keys
+with a message naming the key, so typos in a ``bacttrack.toml`` fail loudly.
+
+Units are in the names: ``*_um`` micrometres, ``*_s`` seconds, ``*_px`` pixels,
+``*_frames`` frames, ``*_deg`` degrees.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, ClassVar, Self
+
+from .errors import InputError, ParameterError
+
+# The paper's setup: 6.5 µm sCMOS pixels behind a 60x objective, 100 frames/s.
+DEFAULT_PIXEL_SIZE_UM = 6.5 / 60.0
+DEFAULT_FPS = 100.0
+
+
+def _check(cond: bool, name: str, msg: str) -> None:
+    if not cond:
+        raise ParameterError(f"parameter {name!r} {msg}")
+
+
+@dataclass(frozen=True)
+class _Params:
+    """Base: validation hook, dict/TOML round trip with unknown keys rejected."""
+
+    section: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:  # overridden per stage
+        pass
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None = None, *, where: str = "") -> Self:
+        data = dict(data or {})
+        names = {f.name for f in fields(cls)}
+        for key in data:
+            if key not in names:
+                loc = f" in {where}" if where else ""
+                raise ParameterError(
+                    f"unknown key {key!r}{loc} for section [{cls.section}]; "
+                    f"allowed keys: {', '.join(sorted(names))}"
+                )
+        kwargs = {}
+        for f in fields(cls):
+            if f.name in data:
+                value = data[f.name]
+                if isinstance(value, list):
+                    value = tuple(value)
+                kwargs[f.name] = value
+        try:
+            return cls(**kwargs)
+        except TypeError as exc:  # wrong type reaching a comparison in validate()
+            raise ParameterError(f"section [{cls.section}]: {exc}") from None
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes: Any) -> Self:
+        return self.from_dict({**self.to_dict(), **changes})
+
+
+@dataclass(frozen=True)
+class StackParams(_Params):
+    """How to open a recording and split its channels."""
+
+    section: ClassVar[str] = "stack"
+    pixel_size_um: float | None = None  # None: from metadata, else the paper's 0.1083
+    fps: float | None = None  # None: from metadata, else 100
+    layout: str = "channels"  # "channels" (hyperstack/OME/two files) or "side-by-side"
+    red_channel: int = 0
+    green_channel: int = 1
+    # side-by-side only: which half is red, and the (dy, dx) shift of green onto red in
+    # pixels; None measures it by phase correlation of the time-averaged halves.
+    red_half: str = "left"
+    split_shift_px: tuple[float, float] | None = None
+
+    def validate(self) -> None:
+        if self.pixel_size_um is not None:
+            _check(self.pixel_size_um > 0, "pixel_size_um", "must be > 0 (µm per pixel)")
+        if self.fps is not None:
+            _check(self.fps > 0, "fps", "must be > 0 (frames per second)")
+        _check(self.layout in ("channels", "side-by-side"), "layout",
+               "must be 'channels' or 'side-by-side'")
+        _check(self.red_half in ("left", "right"), "red_half", "must be 'left' or 'right'")
+        _check(self.red_channel >= 0 and self.green_channel >= 0, "red_channel/green_channel",
+               "must be >= 0")
+        if self.split_shift_px is not None:
+            _check(len(self.split_shift_px) == 2, "split_shift_px", "must be (dy, dx)")
+
+
+@dataclass(frozen=True)
+class DetectParams(_Params):
+    """Detection of one channel. Use :meth:`red` / :meth:`green` for channel defaults."""
+
+    section: ClassVar[str] = "detect"
+    # expected object size (rod body 2.2 x 0.9 µm; bundle blurred by rotation)
+    object_length_um: float = 2.2
+    object_width_um: float = 0.9
+    # static background: temporal percentile over blocks of frames (follows bleaching)
+    background_percentile: float = 50.0
+    background_block_frames: int = 200
+    background_sample_frames: int = 60  # frames sampled per block for the percentile
+    hot_pixel_sigma: float = 8.0  # pixels this far above the temporal median in every frame
+    # threshold on the matched-filtered image, in units of its robust noise sigma
+    threshold_sigma: float = 4.0
+    min_area_px: int = 12
+    max_area_px: int = 2000
+    chunk_frames: int = 64  # frames processed at once (bounds memory)
+    tile_skip: bool = True  # skip tiles with no signal in a cheap first pass
+
+    def validate(self) -> None:
+        _check(self.object_length_um > 0 and self.object_width_um > 0,
+               "object_length_um/object_width_um", "must be > 0")
+        _check(0 <= self.background_percentile <= 100, "background_percentile",
+               "must be within [0, 100]")
+        _check(self.background_block_frames >= 1, "background_block_frames", "must be >= 1")
+        _check(self.background_sample_frames >= 1, "background_sample_frames", "must be >= 1")
+        _check(self.threshold_sigma > 0, "threshold_sigma", "must be > 0")
+        _check(0 < self.min_area_px <= self.max_area_px, "min_area_px",
+               "must be > 0 and <= max_area_px")
+        _check(self.chunk_frames >= 1, "chunk_frames", "must be >= 1")
+
+    @classmethod
+    def red(cls, **changes: Any) -> DetectParams:
+        return cls.from_dict({"object_length_um": 2.2, "object_width_um": 0.9, **changes})
+
+    @classmethod
+    def green(cls, **changes: Any) -> DetectParams:
+        # the rotating helix (radius 0.35 µm, 3.5 µm long) blurs to a ~1.2 µm wide smear
+        return cls.from_dict({"object_length_um": 3.0, "object_width_um": 1.2, **changes})
+
+
+@dataclass(frozen=True)
+class LinkParams(_Params):
+    """Crocker–Grier linking (trackpy) of one channel."""
+
+    section: ClassVar[str] = "link"
+    # largest speed in the lab frame (swimming + drift); search range = max_speed / fps
+    max_speed_um_s: float = 120.0
+    memory_frames: int = 3
+    min_track_frames: int = 5
+    predictive: bool = True  # link in the co-moving frame when a drift velocity is given
+
+    def validate(self) -> None:
+        _check(self.max_speed_um_s > 0, "max_speed_um_s", "must be > 0")
+        _check(self.memory_frames >= 0, "memory_frames", "must be >= 0")
+        _check(self.min_track_frames >= 1, "min_track_frames", "must be >= 1")
+
+
+@dataclass(frozen=True)
+class PairParams(_Params):
+    """Body ↔ bundle pairing."""
+
+    section: ClassVar[str] = "pair"
+    search_radius_um: float = 3.0
+    min_cooccurrence_frames: int = 3  # frames a red/green track pair must share
+    min_cooccurrence_fraction: float = 0.3  # of the shorter track's frames
+
+    def validate(self) -> None:
+        _check(self.search_radius_um > 0, "search_radius_um", "must be > 0")
+        _check(self.min_cooccurrence_frames >= 1, "min_cooccurrence_frames", "must be >= 1")
+        _check(0 <= self.min_cooccurrence_fraction <= 1, "min_cooccurrence_fraction",
+               "must be within [0, 1]")
+
+
+@dataclass(frozen=True)
+class DriftParams(_Params):
+    """Flow drift from non-motile cells."""
+
+    section: ClassVar[str] = "drift"
+    min_track_frames: int = 10
+    step_frames: int = 5  # velocity from displacements over this many frames
+
+    def validate(self) -> None:
+        _check(self.min_track_frames >= 2, "min_track_frames", "must be >= 2")
+        _check(self.step_frames >= 1, "step_frames", "must be >= 1")
+
+
+@dataclass(frozen=True)
+class ModeParams(_Params):
+    """Velocity estimate and per-frame swim-mode labels."""
+
+    section: ClassVar[str] = "modes"
+    wrap_threshold_um: float = 1.1  # paper, Table S1
+    velocity_window_frames: int = 5  # centred window for v_rel (localisation noise at 100 fps)
+    passive_spread_factor: float = 2.0  # passive if |v_rel| < factor * calibration spread
+
+    def validate(self) -> None:
+        _check(self.wrap_threshold_um > 0, "wrap_threshold_um", "must be > 0")
+        _check(self.velocity_window_frames >= 1, "velocity_window_frames", "must be >= 1")
+        _check(self.passive_spread_factor >= 0, "passive_spread_factor", "must be >= 0")
+
+
+@dataclass(frozen=True)
+class RunParams(_Params):
+    """Splitting trajectories into runs."""
+
+    section: ClassVar[str] = "runs"
+    reversal_angle_deg: float = 120.0  # direction change of v_rel that ends a run
+    turn_window_frames: int = 5  # frames each side compared for the direction change
+    min_label_frames: int = 5  # a label change must persist this long to split a run
+    max_gap_frames: int = 2  # a longer gap in the track ends the run
+    min_run_frames: int = 3
+
+    def validate(self) -> None:
+        _check(0 < self.reversal_angle_deg <= 180, "reversal_angle_deg", "must be in (0, 180]")
+        _check(self.turn_window_frames >= 1, "turn_window_frames", "must be >= 1")
+        _check(self.min_label_frames >= 1, "min_label_frames", "must be >= 1")
+        _check(self.max_gap_frames >= 0, "max_gap_frames", "must be >= 0")
+        _check(self.min_run_frames >= 1, "min_run_frames", "must be >= 1")
+
+
+@dataclass(frozen=True)
+class AngleParams(_Params):
+    """ψ and θ."""
+
+    section: ClassVar[str] = "angles"
+    theta_lag_s: float = 0.05  # paper: histograms use ΔT = 0.05 s
+
+    def validate(self) -> None:
+        _check(self.theta_lag_s > 0, "theta_lag_s", "must be > 0")
+
+
+@dataclass(frozen=True)
+class StatsParams(_Params):
+    """Tables, histograms and bootstrap confidence intervals."""
+
+    section: ClassVar[str] = "stats"
+    bin_width_deg: float = 15.0
+    n_bootstrap: int = 1000
+    confidence: float = 0.95
+    seed: int = 0
+    aligned_half_width_deg: float = 45.0
+
+    def validate(self) -> None:
+        _check(0 < self.bin_width_deg <= 180 and (360 / self.bin_width_deg).is_integer(),
+               "bin_width_deg", "must divide 360")
+        _check(self.n_bootstrap >= 10, "n_bootstrap", "must be >= 10")
+        _check(0 < self.confidence < 1, "confidence", "must be in (0, 1)")
+
+
+@dataclass(frozen=True)
+class PipelineParams(_Params):
+    """All stages of ``bacttrack run``; sections of a ``bacttrack.toml``."""
+
+    section: ClassVar[str] = ""
+    stack: StackParams = field(default_factory=StackParams)
+    detect_red: DetectParams = field(default_factory=DetectParams.red)
+    detect_green: DetectParams = field(default_factory=DetectParams.green)
+    link: LinkParams = field(default_factory=LinkParams)
+    pair: PairParams = field(default_factory=PairParams)
+    drift: DriftParams = field(default_factory=DriftParams)
+    modes: ModeParams = field(default_factory=ModeParams)
+    runs: RunParams = field(default_factory=RunParams)
+    angles: AngleParams = field(default_factory=AngleParams)
+    stats: StatsParams = field(default_factory=StatsParams)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None = None, *, where: str = "") -> PipelineParams:
+        data = dict(data or {})
+        kinds = {f.name: f for f in fields(cls)}
+        defaults = cls()
+        kwargs = {}
+        for key, value in data.items():
+            if key not in kinds:
+                loc = f" in {where}" if where else ""
+                raise ParameterError(
+                    f"unknown section [{key}]{loc}; allowed sections: {', '.join(sorted(kinds))}"
+                )
+            if not isinstance(value, dict):
+                raise ParameterError(f"[{key}] must be a table of keys, got {value!r}")
+            base = getattr(defaults, key)
+            merged = {**base.to_dict(), **value}
+            sub = type(base)
+            # unknown keys are checked against the user's keys, not the merged defaults
+            sub.from_dict(value, where=where) if value else None
+            kwargs[key] = sub.from_dict(merged, where=where)
+        return cls(**kwargs)
+
+    def merged(self, overrides: dict[str, Any]) -> PipelineParams:
+        """Return a copy with ``{section: {key: value}}`` overrides applied."""
+        data = {k: getattr(self, k).to_dict() for k in (f.name for f in fields(self))}
+        for section, values in overrides.items():
+            if section not in data:
+                raise ParameterError(f"unknown section [{section}]")
+            data[section].update(values)
+        return PipelineParams.from_dict(data)
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Read a ``bacttrack.toml`` into a ``{section: {key: value}}`` dict (not yet validated)."""
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"not valid TOML: {exc}", path) from None
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror}", path) from None
