@@ -1,0 +1,212 @@
+"""``bacttrack bench``: speed, memory and accuracy of the pipeline on synthetic scenes.
+
+Each scene runs in a fresh Python process so that its peak RSS and its import time are
+its own. Within that process the bare memory-mapped pass over the same file (the
+hardware floor: every byte of the stack touched once) is timed right before the
+pipeline, so the ratio between the two is measured on the same machine state.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import click
+
+T_START = time.perf_counter()
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One benchmark scene (sizes are per channel)."""
+
+    name: str
+    height: int
+    width: int
+    n_frames: int
+    n_cells: int
+    drift_um_s: tuple[float, float] = (0.0, 0.0)
+    seed: int = 1
+
+
+SCENES = {
+    "256": Scene("256", 256, 256, 300, 5),
+    "512": Scene("512", 512, 512, 300, 20),
+    "1024x2048": Scene("1024x2048", 1024, 2048, 100, 80),
+    "4gb": Scene("4gb", 1024, 2048, 1000, 40),
+}
+DEFAULT_SCENES = ("256", "512", "1024x2048")
+
+
+def bare_pass_s(path: str | os.PathLike) -> float:
+    """Seconds to touch every pixel of a TIFF once through a memory map."""
+    import numpy as np
+    import tifffile
+
+    t0 = time.perf_counter()
+    mm = tifffile.memmap(path, mode="r")
+    total = 0
+    step = max(1, (1 << 26) // max(mm[0].nbytes, 1))  # ~64 MB per block
+    for a in range(0, mm.shape[0], step):
+        total += int(np.asarray(mm[a:a + step]).sum(dtype=np.uint64))
+    del mm
+    return time.perf_counter() - t0
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def run_scene(scene: Scene, workdir: Path, *, accuracy: bool = True,
+              overrides: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
+    """Generate ``scene`` (if needed), time the bare pass and the pipeline, score it."""
+    t_imp = time.perf_counter()
+    import pandas as pd
+
+    from .evaluate import detection_scores, mode_scores
+    from .params import PipelineParams
+    from .pipeline import analyse, open_input
+    from .synth import draw_recording, write_recording
+
+    import_s = time.perf_counter() - t_imp
+    prefix = workdir / f"scene_{scene.name}"
+    tif = prefix.with_suffix(".tif")
+    t0 = time.perf_counter()
+    if not tif.exists():
+        rec = draw_recording(n_cells=scene.n_cells, shape=(scene.height, scene.width),
+                             n_frames=scene.n_frames, drift_um_s=scene.drift_um_s,
+                             seed=scene.seed, render=False)
+        write_recording(rec, prefix)
+    synth_s = time.perf_counter() - t0
+    bare = bare_pass_s(tif)
+    params = PipelineParams()
+    if overrides:
+        params = params.merged(overrides)
+    rss_before = _peak_rss_mb()
+    t0 = time.perf_counter()
+    recording = open_input(tif, params=params.stack)
+    result = analyse(recording, params=params, with_stats=True)
+    total = time.perf_counter() - t0
+    out: dict[str, Any] = {
+        "scene": asdict(scene),
+        "stack_mb": tif.stat().st_size / 2**20,
+        "synth_s": synth_s,
+        "import_s": import_s,
+        "bare_pass_s": bare,
+        "pipeline_s": total,
+        "fps": scene.n_frames / total,
+        "ratio_to_bare": total / bare if bare > 0 else float("nan"),
+        "stages_s": result.timings,
+        "peak_rss_mb": _peak_rss_mb(),
+        "peak_rss_before_mb": rss_before,
+        "skipped": result.skipped,
+    }
+    if accuracy:
+        truth = pd.read_csv(f"{prefix}_truth_frames.csv")
+        truth_runs = pd.read_csv(f"{prefix}_truth_runs.csv")
+        red = detection_scores(result.tracks_red, truth, xy=("x_um", "y_um"))
+        green = detection_scores(result.tracks_green, truth, xy=("flag_x_um", "flag_y_um"))
+        modes = mode_scores(result.frames, result.runs, truth, truth_runs)
+        out["accuracy"] = {
+            "body_rmse_um": red["rmse_isolated_um"], "body_p95_um": red["p95_error_um"],
+            "body_recall": red["recall"], "body_false": red["false_rate"],
+            "bundle_rmse_um": green["rmse_isolated_um"], "bundle_recall": green["recall"],
+            "bundle_false": green["false_rate"],
+            **{k: modes[k] for k in ("paired_fraction", "frame_accuracy", "run_accuracy",
+                                     "own_bundle", "switch_recall", "spurious_boundaries")},
+        }
+    return out
+
+
+def _child(scene_name: str, workdir: str, accuracy: bool, overrides: str) -> None:
+    """Entry of the per-scene subprocess: print one JSON line."""
+    scene = SCENES[scene_name]
+    res = run_scene(scene, Path(workdir), accuracy=accuracy,
+                    overrides=json.loads(overrides) if overrides else None)
+    res["process_start_to_import_s"] = T_START
+    print(json.dumps(res, default=float))
+
+
+def run_in_subprocess(scene: str, workdir: Path, *, accuracy: bool = True,
+                      overrides: dict | None = None) -> dict[str, Any]:
+    cmd = [sys.executable, "-c",
+           "import sys, time; t=time.perf_counter(); import bacttrack.bench as b; "
+           "b._child(*sys.argv[1:3], sys.argv[3] == '1', sys.argv[4]); ",
+           scene, str(workdir), "1" if accuracy else "0", json.dumps(overrides or {})]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"scene {scene} failed: {proc.stderr.strip().splitlines()[-1:]}")
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    res["process_wall_s"] = time.perf_counter() - t0
+    return res
+
+
+def startup_s() -> float:
+    """Seconds for `bacttrack --version` in a fresh interpreter (start-up + CLI import)."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "bacttrack.cli", "--version"], capture_output=True,
+                   check=True)
+    return time.perf_counter() - t0
+
+
+def format_table(results: list[dict[str, Any]]) -> str:
+    head = (f"{'scene':>10} {'frames':>6} {'cells':>5} {'MB':>7} {'bare s':>7} {'run s':>7} "
+            f"{'fps':>7} {'x bare':>7} {'RSS MB':>7} {'rmse':>6} {'recall':>6} "
+            f"{'mode':>6} {'run':>6}")
+    lines = [head, "-" * len(head)]
+    nan = float("nan")
+    for r in results:
+        s, a = r["scene"], r.get("accuracy", {})
+        lines.append(
+            f"{s['name']:>10} {s['n_frames']:>6} {s['n_cells']:>5} {r['stack_mb']:>7.0f} "
+            f"{r['bare_pass_s']:>7.3f} {r['pipeline_s']:>7.2f} {r['fps']:>7.0f} "
+            f"{r['ratio_to_bare']:>7.1f} {r['peak_rss_mb']:>7.0f} "
+            f"{a.get('body_rmse_um', nan):>6.3f} {a.get('body_recall', nan):>6.3f} "
+            f"{a.get('frame_accuracy', nan):>6.3f} "
+            f"{a.get('run_accuracy', nan):>6.3f}")
+    lines.append("")
+    for r in results:
+        stages = ", ".join(f"{k} {v:.2f}" for k, v in r["stages_s"].items())
+        lines.append(f"{r['scene']['name']}: stages (s): {stages}; imports {r['import_s']:.2f} s")
+    return "\n".join(lines)
+
+
+@click.command("bench")
+@click.option("--scenes", default=",".join(DEFAULT_SCENES), show_default=True,
+              help=f"Comma-separated scene names from: {', '.join(SCENES)}.")
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), default="bench.json",
+              show_default=True, help="JSON file with every figure.")
+@click.option("--workdir", type=click.Path(file_okay=False), default=None,
+              help="Where to keep the generated scenes (default: a temporary folder).")
+@click.option("--no-accuracy", is_flag=True, help="Skip scoring against the truth.")
+def bench_command(scenes: str, out_path: str, workdir: str | None, no_accuracy: bool) -> None:
+    """Speed, memory and accuracy on synthetic scenes; prints a table, writes JSON."""
+    from ._io import write_json
+    from .errors import InputError
+
+    names = [s.strip() for s in scenes.split(",") if s.strip()]
+    for n in names:
+        if n not in SCENES:
+            raise InputError(f"unknown scene {n!r}; choose from {', '.join(SCENES)}")
+    with tempfile.TemporaryDirectory(prefix="bacttrack-bench-") as tmp:
+        wd = Path(workdir) if workdir else Path(tmp)
+        wd.mkdir(parents=True, exist_ok=True)
+        startup = startup_s()
+        results = []
+        for n in names:
+            click.echo(f"scene {n} ...", err=True)
+            results.append(run_in_subprocess(n, wd, accuracy=not no_accuracy))
+    click.echo(format_table(results))
+    click.echo(f"\nCLI start-up (`bacttrack --version`, fresh interpreter): {startup:.2f} s")
+    write_json({"startup_s": startup, "scenes": results,
+                "cpu_count": os.cpu_count()}, out_path)

@@ -1,0 +1,393 @@
+"""Chain the stages of one recording and write its outputs with provenance.
+
+Each stage is a function from tables (and the stack) to a table; this module only wires
+them, times them, skips what a recording does not need (no drift stage without drift
+data, no pairing or modes for a one-channel input) and writes ``DIR/`` atomically.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from . import __version__
+from ._io import atomic_dir, sha256_file, write_csv, write_json
+from .errors import InputError
+from .params import PipelineParams, StackParams
+
+FRAME_COLUMNS = [
+    "cell_id", "frame", "time_s", "x_um", "y_um", "flag_x_um", "flag_y_um", "p_len_um",
+    "vx_um_s", "vy_um_s", "speed_um_s", "mode", "run_id", "theta_deg", "psi_deg",
+]
+RUN_COLUMNS = [
+    "run_id", "cell_id", "mode", "start_frame", "end_frame", "n_frames", "duration_s",
+    "speed_um_s", "mode_agreement",
+]
+TRACK_COLUMNS = ["track_id", "frame", "x_um", "y_um", "x_px", "y_px", "intensity", "area_px"]
+
+Progress = Callable[[str], None]
+
+
+def _silent(_msg: str) -> None:
+    pass
+
+
+@dataclass
+class Timer:
+    """Wall time per stage, in the order the stages ran."""
+
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    def __call__(self, name: str, func: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return func(*args, **kwargs)
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+
+
+@dataclass
+class Analysis:
+    """Everything one recording produced, in memory."""
+
+    tracks_red: pd.DataFrame
+    tracks_green: pd.DataFrame | None
+    frames: pd.DataFrame
+    runs: pd.DataFrame
+    tables: dict[str, pd.DataFrame]
+    drift: Any
+    drift_source: str | None
+    timings: dict[str, float]
+    skipped: list[str]
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def open_input(
+    path: str | os.PathLike | None = None,
+    *,
+    red: str | os.PathLike | None = None,
+    green: str | os.PathLike | None = None,
+    params: StackParams | None = None,
+):
+    """Open a recording from one file or a red/green pair (see :mod:`bacttrack.stack`)."""
+    from .stack import open_recording
+
+    if path is None and red is None:
+        raise InputError("give a STACK or --red FILE (and --green FILE)")
+    return open_recording(path, red=red, green=green, params=params or StackParams())
+
+
+def detect_and_link(
+    frames_stack: Any,
+    *,
+    detect_params: Any,
+    link_params: Any,
+    pixel_size_um: float,
+    fps: float,
+    drift_um_s: tuple[float, float] | None = None,
+) -> tuple[pd.DataFrame, pd.DataFrame, dict[str, float]]:
+    """Detect one channel and link it; returns detections, tracks and stage times."""
+    from .detect import detect_channel
+    from .link import link_channel
+
+    timer = Timer()
+    det = timer("detect", detect_channel, frames_stack, params=detect_params,
+                pixel_size_um=pixel_size_um)
+    trk = timer("link", link_channel, det, params=link_params, fps=fps, drift_um_s=drift_um_s)
+    return det, trk, timer.seconds
+
+
+def track_channels(recording: Any, params: PipelineParams, *,
+                   drift_um_s: tuple[float, float] | None = None,
+                   progress: Progress = _silent) -> tuple[dict, dict, dict[str, float]]:
+    """Detect and link every channel present, the two channels in parallel threads.
+
+    Returns ``(detections, tracks, timings)`` keyed by ``"red"`` / ``"green"``.
+    """
+    jobs = {"red": (recording.red, params.detect_red)}
+    if recording.green is not None:
+        jobs["green"] = (recording.green, params.detect_green)
+    kw = dict(link_params=params.link, pixel_size_um=recording.pixel_size_um,
+              fps=recording.fps, drift_um_s=drift_um_s)
+    progress(f"detecting and linking {', '.join(jobs)} ({recording.n_frames} frames)")
+    # scipy.ndimage and numpy release the GIL in the heavy loops, so threads overlap.
+    with ThreadPoolExecutor(max_workers=len(jobs)) as pool:
+        futures = {
+            ch: pool.submit(detect_and_link, stack, detect_params=dp, **kw)
+            for ch, (stack, dp) in jobs.items()
+        }
+        results = {ch: f.result() for ch, f in futures.items()}
+    dets = {ch: r[0] for ch, r in results.items()}
+    trks = {ch: r[1] for ch, r in results.items()}
+    timings = {f"{stage}_{ch}": t for ch, r in results.items() for stage, t in r[2].items()}
+    return dets, trks, timings
+
+
+def drift_from_calibration(path: str | os.PathLike, params: PipelineParams, *,
+                           progress: Progress = _silent):
+    """Measure the flow drift on a recording of non-motile cells (red channel)."""
+    from .drift import measure_drift
+
+    rec = open_input(path, params=params.stack)
+    progress(f"measuring drift on {path}")
+    _, trk, _ = detect_and_link(rec.red, detect_params=params.detect_red,
+                                link_params=params.link, pixel_size_um=rec.pixel_size_um,
+                                fps=rec.fps)
+    try:
+        return measure_drift(trk, params=params.drift, fps=rec.fps), rec
+    except InputError as exc:
+        raise InputError(exc.problem, path) from None
+
+
+def load_drift(source: str | os.PathLike | None, params: PipelineParams, *,
+               progress: Progress = _silent):
+    """Drift from a ``drift.json``, a calibration stack, or none (zero drift).
+
+    Returns ``(drift, description)``; the description lands in summary.json.
+    """
+    from .drift import Drift, read_drift_json
+
+    if source is None:
+        return Drift.zero(), None
+    src = Path(source)
+    if not src.exists():
+        raise InputError("drift file does not exist", src)
+    if src.suffix.lower() == ".json":
+        return read_drift_json(src), f"drift.json {src}"
+    drift, _ = drift_from_calibration(src, params, progress=progress)
+    return drift, f"calibration stack {src}"
+
+
+# --------------------------------------------------------------------------- analysis
+
+
+def _empty(columns: list[str]) -> pd.DataFrame:
+    return pd.DataFrame({c: pd.Series(dtype=float) for c in columns})
+
+
+def single_channel_frames(tracks_red: pd.DataFrame, *, fps: float, drift: Any,
+                          params: PipelineParams) -> pd.DataFrame:
+    """frames for a one-channel input: tracking, velocities and θ; no pairing or modes."""
+    from .angles import add_angles
+    from .modes import add_velocity
+
+    paired = tracks_red[["track_id", "frame", "x_um", "y_um"]].rename(
+        columns={"track_id": "cell_id"})
+    paired["flag_x_um"] = np.nan
+    paired["flag_y_um"] = np.nan
+    paired["green_track_id"] = pd.array([pd.NA] * len(paired), dtype="Int64")
+    table = add_velocity(paired, fps=fps, drift=drift, params=params.modes)
+    table["p_len_um"] = np.nan
+    table["mode"] = "unknown"
+    table["run_id"] = pd.array([pd.NA] * len(table), dtype="Int64")
+    return add_angles(table, flow_dir=drift.flow_direction(), fps=fps, params=params.angles)
+
+
+def analyse(recording: Any, *, params: PipelineParams, drift: Any = None,
+            drift_source: str | None = None, progress: Progress = _silent,
+            with_stats: bool = True) -> Analysis:
+    """Run every stage a recording needs, in memory.
+
+    Parameters
+    ----------
+    recording : bacttrack.stack.Recording
+        The opened input; ``recording.green`` may be None (one channel).
+    params : PipelineParams
+        Parameters of every stage.
+    drift : bacttrack.drift.Drift, optional
+        Flow drift; None means no drift data (nothing subtracted).
+    """
+    from .angles import add_angles
+    from .drift import Drift
+    from .modes import add_velocity, label_frames
+    from .pair import pair_tracks
+    from .runs import split_runs
+
+    timer = Timer()
+    skipped: list[str] = []
+    if drift is None:
+        drift = Drift.zero()
+        skipped.append("drift (no drift data given: nothing subtracted)")
+    fps = recording.fps
+    predictive = (drift.vx_um_s, drift.vy_um_s) if params.link.predictive else None
+    _, trks, t_track = track_channels(recording, params, drift_um_s=predictive,
+                                      progress=progress)
+    timer.seconds.update(t_track)
+    tracks_red, tracks_green = trks["red"], trks.get("green")
+
+    if tracks_green is None:
+        skipped.append("pair, modes, runs (one-channel input)")
+        frames = timer("velocity", single_channel_frames, tracks_red, fps=fps, drift=drift,
+                       params=params)
+        runs = _empty(RUN_COLUMNS)
+    else:
+        progress(f"pairing {tracks_red.track_id.nunique()} body tracks with "
+                 f"{tracks_green.track_id.nunique()} bundle tracks")
+        paired = timer("pair", pair_tracks, tracks_red, tracks_green, params=params.pair)
+        table = timer("velocity", add_velocity, paired, fps=fps, drift=drift,
+                      params=params.modes)
+        table = timer("modes", label_frames, table, drift=drift, params=params.modes)
+        table, runs = timer("runs", split_runs, table, fps=fps, params=params.runs)
+        frames = timer("angles", add_angles, table, flow_dir=drift.flow_direction(), fps=fps,
+                       params=params.angles)
+    frames = _order(frames, FRAME_COLUMNS, fps)
+    runs = _order(runs, RUN_COLUMNS, None)
+    tables: dict[str, pd.DataFrame] = {}
+    if with_stats:
+        from .stats import compute_stats
+
+        tables = timer("stats", compute_stats, frames, runs, params=params.stats,
+                       flow_dir=drift.flow_direction())
+    return Analysis(tracks_red=_order(tracks_red, TRACK_COLUMNS, None),
+                    tracks_green=None if tracks_green is None else
+                    _order(tracks_green, TRACK_COLUMNS, None),
+                    frames=frames, runs=runs, tables=tables, drift=drift,
+                    drift_source=drift_source, timings=timer.seconds, skipped=skipped)
+
+
+def _order(df: pd.DataFrame, first: list[str], fps: float | None) -> pd.DataFrame:
+    df = df.copy()
+    if fps is not None and "time_s" not in df and "frame" in df:
+        df["time_s"] = df["frame"] / fps
+    for c in first:
+        if c not in df:
+            df[c] = np.nan
+    rest = [c for c in df.columns if c not in first]
+    return df[first + rest].reset_index(drop=True)
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def provenance(recording: Any, params: PipelineParams) -> dict[str, Any]:
+    """Inputs, their hashes, versions and every parameter used."""
+    return {
+        "bacttrack_version": __version__,
+        "python": platform.python_version(),
+        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        "inputs": [{"path": str(Path(p).resolve()), "sha256": sha256_file(p)}
+                   for p in recording.paths],
+        "input": str(Path(recording.paths[0]).resolve()),
+        "sha256": sha256_file(recording.paths[0]),
+        "pixel_size_um": recording.pixel_size_um,
+        "pixel_size_source": recording.pixel_size_source,
+        "fps": recording.fps,
+        "fps_source": recording.fps_source,
+        "n_frames": recording.n_frames,
+        "shape_yx": list(recording.shape),
+        "channels": ["red"] + (["green"] if recording.green is not None else []),
+        "split_shift_px": getattr(recording, "split_shift_px", None),
+        "parameters": {k: v for k, v in params.to_dict().items()},
+    }
+
+
+def counts(result: Analysis) -> dict[str, Any]:
+    runs = result.runs
+    per_mode = runs["mode"].value_counts().to_dict() if len(runs) else {}
+    return {
+        "tracks_red": int(result.tracks_red.track_id.nunique()) if len(result.tracks_red) else 0,
+        "tracks_green": (None if result.tracks_green is None else
+                         int(result.tracks_green.track_id.nunique())
+                         if len(result.tracks_green) else 0),
+        "cells": int(result.frames.cell_id.nunique()) if len(result.frames) else 0,
+        "frames": len(result.frames),
+        "runs": len(runs),
+        "runs_per_mode": {m: int(per_mode.get(m, 0))
+                          for m in ("push", "pull", "wrapped", "passive", "unknown")},
+        "frames_per_mode": result.frames["mode"].value_counts().to_dict()
+        if len(result.frames) else {},
+    }
+
+
+def drift_summary(result: Analysis) -> dict[str, Any]:
+    d = result.drift
+    if result.drift_source is None:
+        return {"used": False, "note": "no drift data given: velocities are lab-frame, "
+                "nothing subtracted; flow direction taken as +y"}
+    return {"used": True, "source": result.drift_source, "vx_um_s": d.vx_um_s,
+            "vy_um_s": d.vy_um_s, "sx_um_s": d.sx_um_s, "sy_um_s": d.sy_um_s,
+            "n_tracks": d.n_tracks, "n_steps": d.n_steps,
+            "flow_direction": list(d.flow_direction())}
+
+
+def write_outputs(result: Analysis, out_dir: Path, *, summary: dict[str, Any],
+                  plots: bool = True) -> None:
+    """Write frames/runs/tracks/stats/plots/summary into ``out_dir`` (which exists)."""
+    write_csv(result.frames, out_dir / "frames.csv")
+    write_csv(result.runs, out_dir / "runs.csv")
+    write_csv(result.tracks_red, out_dir / "tracks_red.csv")
+    if result.tracks_green is not None:
+        write_csv(result.tracks_green, out_dir / "tracks_green.csv")
+    if result.tables:
+        from .stats import write_stats
+
+        write_stats(result.tables, out_dir / "stats")
+        if plots:
+            from .plots import make_plots
+
+            t0 = time.perf_counter()
+            make_plots(result.frames, result.runs, result.tables, out_dir / "plots",
+                       flow_dir=result.drift.flow_direction())
+            summary["wall_time_s"]["plots"] = time.perf_counter() - t0
+    write_json(summary, out_dir / "summary.json")
+
+
+def run_recording(
+    path: str | os.PathLike | None,
+    out_dir: str | os.PathLike,
+    *,
+    red: str | os.PathLike | None = None,
+    green: str | os.PathLike | None = None,
+    params: PipelineParams | None = None,
+    drift_source: str | os.PathLike | None = None,
+    drift: Any = None,
+    plots: bool = True,
+    progress: Progress = _silent,
+) -> dict[str, Any]:
+    """The whole analysis of one recording into ``out_dir`` (``bacttrack run``).
+
+    Outputs are built in a temporary folder beside ``out_dir`` and swapped in only when
+    complete, so a re-run replaces the old outputs atomically and a failure leaves them be.
+
+    Returns
+    -------
+    summary : dict
+        What ``summary.json`` holds.
+    """
+    params = params or PipelineParams()
+    t_start = time.perf_counter()
+    timer = Timer()
+    recording = timer("open", open_input, path, red=red, green=green, params=params.stack)
+    for note in recording.notices:
+        progress(note)
+    if drift is None and drift_source is not None:
+        drift, desc = timer("drift", load_drift, drift_source, params, progress=progress)
+    else:
+        desc = None if drift is None else "given"
+    result = analyse(recording, params=params, drift=drift, drift_source=desc,
+                     progress=progress)
+    summary = {
+        **provenance(recording, params),
+        "drift": drift_summary(result),
+        "skipped_stages": result.skipped,
+        "counts": counts(result),
+        "wall_time_s": {**timer.seconds, **result.timings},
+    }
+    progress(f"writing outputs to {out_dir}")
+    with atomic_dir(out_dir) as tmp:
+        write_outputs(result, tmp, summary=summary, plots=plots)
+        summary["wall_time_s"]["total"] = time.perf_counter() - t_start
+        write_json(summary, tmp / "summary.json")
+    return summary

@@ -1,0 +1,114 @@
+"""End-to-end swim-mode accuracy against synthetic ground truth and the real recording.
+
+Tolerances are the acceptance figures of the swim-mode issue; the printed figures
+(`pytest -s`) are the ones quoted in the closing notes.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bacttrack.drift import Drift
+from bacttrack.evaluate import mode_scores
+from bacttrack.params import PipelineParams
+from bacttrack.pipeline import analyse, drift_from_calibration, open_input
+from bacttrack.synth import draw_recording, write_recording
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "real_data" / "Substack_01_wrap.tif"
+
+# acceptance figures (issue "Swim modes end to end")
+MIN_PAIRED = 0.90
+MIN_FRAME_ACC = 0.95
+MIN_RUN_ACC = 0.97
+MIN_OWN_BUNDLE = 0.99
+MIN_SWITCH_RECALL = 0.90
+MAX_SPURIOUS = 0.10
+DRIFT_TOL_UM_S = 1.0
+FLOW_ACC_DROP = 0.02
+
+
+def _scene(tmp: Path, name: str, **kw):
+    rec = draw_recording(shape=(512, 512), n_frames=300, n_cells=20, **kw)
+    write_recording(rec, tmp / name)
+    return tmp / f"{name}.tif", rec
+
+
+@pytest.fixture(scope="module")
+def still(tmp_path_factory):
+    tif, rec = _scene(tmp_path_factory.mktemp("still"), "still", seed=11)
+    result = analyse(open_input(tif), params=PipelineParams(), with_stats=False)
+    return rec, result
+
+
+@pytest.fixture(scope="module")
+def flow(tmp_path_factory):
+    d = tmp_path_factory.mktemp("flow")
+    tif, rec = _scene(d, "flow", seed=11, drift_um_s=(0.0, 60.0))
+    calib = draw_recording(shape=(512, 512), n_frames=150, n_cells=15, passive=True,
+                           drift_um_s=(0.0, 60.0), seed=12)
+    write_recording(calib, d / "calib")
+    drift, _ = drift_from_calibration(d / "calib.tif", PipelineParams())
+    with_drift = analyse(open_input(tif), params=PipelineParams(), drift=drift,
+                         drift_source="test", with_stats=False)
+    without = analyse(open_input(tif), params=PipelineParams(), with_stats=False)
+    return rec, drift, with_drift, without
+
+
+def _scores(rec, result):
+    s = mode_scores(result.frames, result.runs, rec.frames, rec.runs)
+    print({k: round(v, 4) if isinstance(v, float) else v for k, v in s.items()})
+    return s
+
+
+def test_modes_without_flow(still):
+    rec, result = still
+    s = _scores(rec, result)
+    assert s["paired_fraction"] >= MIN_PAIRED
+    assert s["frame_accuracy"] >= MIN_FRAME_ACC
+    assert s["run_accuracy"] >= MIN_RUN_ACC
+    assert s["own_bundle"] >= MIN_OWN_BUNDLE
+    assert s["switch_recall"] >= MIN_SWITCH_RECALL
+    assert s["spurious_boundaries"] <= MAX_SPURIOUS
+
+
+def test_drift_recovered_and_needed(still, flow):
+    rec, drift, with_drift, without = flow
+    print(f"drift measured ({drift.vx_um_s:.3f}, {drift.vy_um_s:.3f}) µm/s, "
+          f"spread ({drift.sx_um_s:.3f}, {drift.sy_um_s:.3f}), {drift.n_tracks} tracks")
+    assert abs(drift.vx_um_s - 0.0) <= DRIFT_TOL_UM_S
+    assert abs(drift.vy_um_s - 60.0) <= DRIFT_TOL_UM_S
+    s_still = mode_scores(still[1].frames, still[1].runs, still[0].frames, still[0].runs)
+    s_flow = _scores(rec, with_drift)
+    s_none = _scores(rec, without)
+    assert s_flow["frame_accuracy"] >= s_still["frame_accuracy"] - FLOW_ACC_DROP
+    assert s_flow["frame_accuracy"] >= MIN_FRAME_ACC - FLOW_ACC_DROP
+    # without subtraction a 60 µm/s flow dominates P·v: accuracy collapses towards chance
+    assert s_none["frame_accuracy"] < s_flow["frame_accuracy"] - 0.2
+
+
+def test_zero_drift_is_identity(still):
+    rec, result = still
+    assert np.isclose(Drift.zero().vx_um_s, 0.0)
+    assert result.skipped and "drift" in result.skipped[0]
+
+
+@pytest.mark.skipif(not REAL.exists(), reason="real recording not available")
+def test_real_recording_is_one_wrapped_run():
+    result = analyse(open_input(REAL), params=PipelineParams(), with_stats=False)
+    f = result.frames
+    long_cells = f.groupby("cell_id").size()
+    long_cells = long_cells[long_cells >= 20]
+    assert len(long_cells) == 1, long_cells
+    cell = f[f.cell_id == long_cells.index[0]]
+    paired = cell[cell.flag_x_um.notna()]
+    assert len(paired) >= 0.8 * len(cell)
+    labelled = paired[paired["mode"] != "unknown"]
+    wrapped = (labelled["mode"] == "wrapped").mean()
+    print(f"real: {len(cell)} frames, {len(paired)} paired, wrapped fraction {wrapped:.3f}, "
+          f"|P| median {paired.p_len_um.median():.2f} µm")
+    assert wrapped >= 0.90
+    runs = result.runs[result.runs.cell_id == long_cells.index[0]]
+    assert len(runs) == 1 and runs.iloc[0]["mode"] == "wrapped"
