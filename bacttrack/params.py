@@ -114,6 +114,8 @@ class DetectParams(_Params):
     hot_pixel_sigma: float = 8.0  # pixels this far above the temporal median in every frame
     # threshold on the matched-filtered image, in units of its robust noise sigma
     threshold_sigma: float = 4.0
+    # hysteresis: regions grow from the seeds above threshold_sigma down to this level
+    low_threshold_sigma: float = 2.0
     min_area_px: int = 12
     max_area_px: int = 2000
     chunk_frames: int = 64  # frames processed at once (bounds memory)
@@ -127,6 +129,8 @@ class DetectParams(_Params):
         _check(self.background_block_frames >= 1, "background_block_frames", "must be >= 1")
         _check(self.background_sample_frames >= 1, "background_sample_frames", "must be >= 1")
         _check(self.threshold_sigma > 0, "threshold_sigma", "must be > 0")
+        _check(self.low_threshold_sigma > 0, "low_threshold_sigma",
+               "must be > 0 (capped at threshold_sigma)")
         _check(0 < self.min_area_px <= self.max_area_px, "min_area_px",
                "must be > 0 and <= max_area_px")
         _check(self.chunk_frames >= 1, "chunk_frames", "must be >= 1")
@@ -166,12 +170,16 @@ class PairParams(_Params):
     search_radius_um: float = 3.0
     min_cooccurrence_frames: int = 3  # frames a red/green track pair must share
     min_cooccurrence_fraction: float = 0.3  # of the shorter track's frames
+    # per-frame cost = distance + axis_weight * the bundle's distance from the body's long
+    # axis (orientation_deg of the red detections; a bundle lies on that axis); 0 disables
+    axis_weight: float = 1.0
 
     def validate(self) -> None:
         _check(self.search_radius_um > 0, "search_radius_um", "must be > 0")
         _check(self.min_cooccurrence_frames >= 1, "min_cooccurrence_frames", "must be >= 1")
         _check(0 <= self.min_cooccurrence_fraction <= 1, "min_cooccurrence_fraction",
                "must be within [0, 1]")
+        _check(self.axis_weight >= 0, "axis_weight", "must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -209,6 +217,9 @@ class RunParams(_Params):
     section: ClassVar[str] = "runs"
     reversal_angle_deg: float = 120.0  # direction change of v_rel that ends a run
     turn_window_frames: int = 5  # frames each side compared for the direction change
+    # frames next to a candidate turn left out of both means: the velocity window smears a
+    # turn over +-(velocity_window_frames - 1) // 2 frames (2 for the default 5)
+    turn_guard_frames: int = 2
     min_label_frames: int = 5  # a label change must persist this long to split a run
     max_gap_frames: int = 2  # a longer gap in the track ends the run
     min_run_frames: int = 3
@@ -216,6 +227,7 @@ class RunParams(_Params):
     def validate(self) -> None:
         _check(0 < self.reversal_angle_deg <= 180, "reversal_angle_deg", "must be in (0, 180]")
         _check(self.turn_window_frames >= 1, "turn_window_frames", "must be >= 1")
+        _check(self.turn_guard_frames >= 0, "turn_guard_frames", "must be >= 0")
         _check(self.min_label_frames >= 1, "min_label_frames", "must be >= 1")
         _check(self.max_gap_frames >= 0, "max_gap_frames", "must be >= 0")
         _check(self.min_run_frames >= 1, "min_run_frames", "must be >= 1")

@@ -192,7 +192,8 @@ def single_channel_frames(tracks_red: pd.DataFrame, *, fps: float, drift: Any,
     table["p_len_um"] = np.nan
     table["mode"] = "unknown"
     table["run_id"] = pd.array([pd.NA] * len(table), dtype="Int64")
-    return add_angles(table, flow_dir=drift.flow_direction(), fps=fps, params=params.angles)
+    return add_angles(table, flow_dir=drift.flow_direction(), fps=fps, params=params.angles,
+                      drift=drift)
 
 
 def analyse(recording: Any, *, params: PipelineParams, drift: Any = None,
@@ -241,7 +242,7 @@ def analyse(recording: Any, *, params: PipelineParams, drift: Any = None,
         table = timer("modes", label_frames, table, drift=drift, params=params.modes)
         table, runs = timer("runs", split_runs, table, fps=fps, params=params.runs)
         frames = timer("angles", add_angles, table, flow_dir=drift.flow_direction(), fps=fps,
-                       params=params.angles)
+                       params=params.angles, drift=drift)
     frames = _order(frames, FRAME_COLUMNS, fps)
     runs = _order(runs, RUN_COLUMNS, None)
     tables: dict[str, pd.DataFrame] = {}

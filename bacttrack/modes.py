@@ -1,0 +1,256 @@
+"""Relative velocity of the cell body and the per-frame swim mode.
+
+Velocity
+--------
+At 100 frames/s the frame-to-frame displacement of a swimming cell (0.2-0.4 µm) is comparable
+to the localisation noise of a blurred body (~0.05 µm per axis, i.e. ~7 µm/s of velocity
+noise per axis), so :func:`add_velocity` does not difference adjacent frames. For every row
+it fits a straight line to the body positions of the same cell within a centred window of
+``velocity_window_frames`` frames (``frame - h .. frame + h`` with ``h = (w - 1) // 2``, at
+least 1, so the window is rounded up to an odd number >= 3) by least squares against the
+actual times (``frame / fps``). This is the Savitzky-Golay first derivative where the track
+is complete; frames missing from the track simply drop out of the fit, and at track ends the
+window shrinks to the frames that exist (a one-sided fit). The slope is NaN where fewer than
+two points are available. The drift velocity is then subtracted: v_rel = v - v_drift.
+
+Modes
+-----
+:func:`label_frames` computes P = r_body - r_bundle (``px_um, py_um, p_len_um``) and labels
+every row, in this order of precedence:
+
+1. ``unknown`` where the body has no paired bundle in that frame or v_rel is undefined;
+2. ``passive`` where a calibration spread is available (``drift.has_spread``) and
+   ``|v_rel| < passive_spread_factor * drift.spread_um_s``: a cell that does not move relative
+   to the flow has no swim mode, whatever its bundle looks like, so passive wins over wrapped;
+3. ``wrapped`` where ``|P| < wrap_threshold_um``;
+4. ``push`` where ``P . v_rel > 0``, otherwise ``pull``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from .drift import Drift
+from .errors import InputError
+from .params import ModeParams
+
+MODES: tuple[str, ...] = ("push", "pull", "wrapped", "passive", "unknown")
+
+
+def require_columns(table: pd.DataFrame, columns: list[str], what: str) -> None:
+    """Raise :class:`InputError` when ``table`` lacks any of ``columns``.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        Table to check.
+    columns : list of str
+        Required column names.
+    what : str
+        Name of the table for the message.
+    """
+    missing = [c for c in columns if c not in table.columns]
+    if missing:
+        raise InputError(f"{what} table lacks column(s) {', '.join(missing)}")
+
+
+def shifted_rows(group: np.ndarray, frame: np.ndarray, offset: int) -> np.ndarray:
+    """Row index of the same group at ``frame + offset``, or -1 where there is none.
+
+    Parameters
+    ----------
+    group : numpy.ndarray
+        Integer group code per row (e.g. from :func:`pandas.factorize` of ``cell_id``).
+    frame : numpy.ndarray
+        Integer frame per row; (group, frame) must be unique.
+    offset : int
+        Frame offset to look up.
+
+    Returns
+    -------
+    numpy.ndarray
+        int64 row indices into the input arrays, -1 where the frame is absent.
+    """
+    group = np.asarray(group, dtype=np.int64)
+    frame = np.asarray(frame, dtype=np.int64)
+    n = len(frame)
+    if n == 0:
+        return np.empty(0, dtype=np.int64)
+    fmin, fmax = int(frame.min()), int(frame.max())
+    span = fmax - fmin + 1
+    keys = group * span + (frame - fmin)
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    target_frame = frame + offset
+    inside = (target_frame >= fmin) & (target_frame <= fmax)
+    target = group * span + (target_frame - fmin)
+    pos = np.clip(np.searchsorted(sorted_keys, target), 0, n - 1)
+    found = inside & (sorted_keys[pos] == target)
+    return np.where(found, order[pos], -1)
+
+
+def _window_half_width(window_frames: int) -> int:
+    return max(1, (int(window_frames) - 1) // 2)
+
+
+def local_slope(
+    group: np.ndarray, frame: np.ndarray, values: np.ndarray, *, fps: float, half_width: int
+) -> np.ndarray:
+    """Least-squares slope of ``values`` against time in a centred window, per group.
+
+    Parameters
+    ----------
+    group, frame : numpy.ndarray
+        Group code and integer frame of each row.
+    values : numpy.ndarray
+        Positions (µm), one per row; NaN values are left out of the fits.
+    fps : float
+        Frame rate; times are ``frame / fps``.
+    half_width : int
+        Rows with ``|frame' - frame| <= half_width`` of the same group enter the fit.
+
+    Returns
+    -------
+    numpy.ndarray
+        Slope in units of ``values`` per second; NaN where fewer than two points.
+    """
+    values = np.asarray(values, dtype=float)
+    sums = np.zeros((5, len(values)))  # n, sum t, sum tt, sum d, sum td
+    for k in range(-half_width, half_width + 1):
+        j = shifted_rows(group, frame, k)
+        ok = j >= 0
+        d = np.where(ok, values[np.where(ok, j, 0)] - values, np.nan)
+        ok &= np.isfinite(d)
+        t = k / fps
+        sums[0] += ok
+        sums[1] += ok * t
+        sums[2] += ok * t * t
+        sums[3] += np.where(ok, d, 0.0)
+        sums[4] += np.where(ok, t * d, 0.0)
+    n, st, stt, sd, std = sums
+    den = n * stt - st * st
+    good = (n >= 2) & (den > 0) & np.isfinite(values)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        slope = (n * std - st * sd) / den
+    return np.where(good, slope, np.nan)
+
+
+def add_velocity(
+    paired: pd.DataFrame, *, fps: float, drift: Drift, params: ModeParams
+) -> pd.DataFrame:
+    """Add the drift-subtracted body velocity ``vx_um_s, vy_um_s, speed_um_s``.
+
+    Parameters
+    ----------
+    paired : pandas.DataFrame
+        Table with ``cell_id, frame, x_um, y_um`` (one row per cell and frame).
+    fps : float
+        Frame rate (frames per second).
+    drift : Drift
+        Drift velocity to subtract.
+    params : ModeParams
+        ``velocity_window_frames`` sets the fitting window (see module docstring).
+
+    Returns
+    -------
+    pandas.DataFrame
+        A copy of ``paired`` (same row order) with ``time_s`` (if absent), ``vx_um_s``,
+        ``vy_um_s`` and ``speed_um_s``; ``attrs["drift"]`` records the drift subtracted.
+    """
+    require_columns(paired, ["cell_id", "frame", "x_um", "y_um"], "paired")
+    if not fps > 0:
+        raise ValueError(f"fps must be > 0, got {fps!r}")
+    out = paired.copy()
+    group = pd.factorize(out["cell_id"])[0]
+    frame = out["frame"].to_numpy(dtype=np.int64)
+    h = _window_half_width(params.velocity_window_frames)
+    vx = local_slope(group, frame, out["x_um"].to_numpy(float), fps=fps, half_width=h)
+    vy = local_slope(group, frame, out["y_um"].to_numpy(float), fps=fps, half_width=h)
+    if "time_s" not in out.columns:
+        out["time_s"] = frame / fps
+    out["vx_um_s"] = vx - drift.vx_um_s
+    out["vy_um_s"] = vy - drift.vy_um_s
+    out["speed_um_s"] = np.hypot(out["vx_um_s"], out["vy_um_s"])
+    out.attrs["drift"] = drift  # lets add_angles subtract the same drift by default
+    return out
+
+
+def classify(
+    px: np.ndarray,
+    py: np.ndarray,
+    vx: np.ndarray,
+    vy: np.ndarray,
+    *,
+    wrap_threshold_um: float,
+    passive_below_um_s: float | None,
+) -> np.ndarray:
+    """Per-frame mode from P and v_rel arrays (precedence as in the module docstring).
+
+    Parameters
+    ----------
+    px, py : numpy.ndarray
+        Pointing vector P = r_body - r_bundle (NaN where unpaired).
+    vx, vy : numpy.ndarray
+        Relative velocity (NaN where undefined).
+    wrap_threshold_um : float
+        ``wrapped`` below this |P|.
+    passive_below_um_s : float or None
+        ``passive`` below this |v_rel|; None disables the passive label.
+
+    Returns
+    -------
+    numpy.ndarray
+        Object array of mode strings.
+    """
+    p_len = np.hypot(px, py)
+    speed = np.hypot(vx, vy)
+    dot = px * vx + py * vy
+    mode = np.where(dot > 0, "push", "pull").astype(object)
+    mode[p_len < wrap_threshold_um] = "wrapped"
+    if passive_below_um_s is not None:
+        mode[speed < passive_below_um_s] = "passive"
+    defined = np.isfinite(p_len) & np.isfinite(speed)
+    mode[~defined] = "unknown"
+    return mode
+
+
+def label_frames(table: pd.DataFrame, *, drift: Drift, params: ModeParams) -> pd.DataFrame:
+    """Add ``px_um, py_um, p_len_um`` and the per-frame ``mode``.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        Output of :func:`add_velocity` (needs ``x_um, y_um, flag_x_um, flag_y_um,
+        vx_um_s, vy_um_s``).
+    drift : Drift
+        Its spread enables the ``passive`` label (see module docstring).
+    params : ModeParams
+        Wrap threshold and passive factor.
+
+    Returns
+    -------
+    pandas.DataFrame
+        A copy with the new columns.
+    """
+    cols = ["x_um", "y_um", "flag_x_um", "flag_y_um", "vx_um_s", "vy_um_s"]
+    require_columns(table, cols, "frames")
+    out = table.copy()
+    px = (out["x_um"] - out["flag_x_um"]).to_numpy(float)
+    py = (out["y_um"] - out["flag_y_um"]).to_numpy(float)
+    passive_below = None
+    if drift.has_spread and params.passive_spread_factor > 0:
+        passive_below = params.passive_spread_factor * drift.spread_um_s
+    mode = classify(
+        px,
+        py,
+        out["vx_um_s"].to_numpy(float),
+        out["vy_um_s"].to_numpy(float),
+        wrap_threshold_um=params.wrap_threshold_um,
+        passive_below_um_s=passive_below,
+    )
+    out["px_um"] = px
+    out["py_um"] = py
+    out["p_len_um"] = np.hypot(px, py)
+    out["mode"] = pd.Series(mode, index=out.index, dtype="str")
+    return out

@@ -1,0 +1,176 @@
+"""Run splitting: reversals, turns, persistent label changes, flickers and gaps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from bacttrack.drift import Drift
+from bacttrack.modes import add_velocity, label_frames
+from bacttrack.params import ModeParams, RunParams
+from bacttrack.runs import RUN_COLUMNS, smooth_blocks, split_runs
+
+FPS = 100.0
+PARAMS = RunParams()
+TOL = 3  # frames
+
+
+def path_frames(velocity, p_vec, *, cell=0, seed=0, frames=None, noise=(0.05, 0.1),
+                drift=None):
+    """Per-frame table from per-frame velocity (n, 2) and pointing vector P (n, 2).
+
+    Positions integrate the velocity; the bundle sits at body - P. Runs through
+    add_velocity and label_frames like the pipeline.
+    """
+    drift = drift or Drift.zero()
+    rng = np.random.default_rng(seed)
+    velocity = np.asarray(velocity, float)
+    n = len(velocity)
+    body = np.vstack([[0.0, 0.0], np.cumsum(velocity[:-1], axis=0) / FPS])
+    bundle = body - np.asarray(p_vec, float) + rng.normal(0, noise[1], (n, 2))
+    body = body + rng.normal(0, noise[0], (n, 2))
+    t = pd.DataFrame({"cell_id": cell, "frame": np.arange(n), "x_um": body[:, 0],
+                      "y_um": body[:, 1], "flag_x_um": bundle[:, 0],
+                      "flag_y_um": bundle[:, 1]})
+    if frames is not None:
+        t = t[t.frame.isin(frames)]
+    t = add_velocity(t, fps=FPS, drift=drift, params=ModeParams())
+    return label_frames(t, drift=drift, params=ModeParams())
+
+
+def const(vec, n):
+    return np.tile(np.asarray(vec, float), (n, 1))
+
+
+def starts(runs):
+    return runs.start_frame.tolist()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_reversal_push_to_pull(seed):
+    v = np.vstack([const((25, 0), 100), const((-25, 0), 100)])
+    frames = path_frames(v, const((2.2, 0), 200), seed=seed)
+    out, runs = split_runs(frames, fps=FPS, params=PARAMS)
+    assert runs["mode"].tolist() == ["push", "pull"]
+    assert abs(runs.start_frame.iloc[1] - 100) <= TOL
+    assert runs.mode_agreement.min() > 0.95
+
+
+def test_reversal_without_label_change_splits_on_turn():
+    v = np.vstack([const((0, 25), 80), const((0, -25), 120)])
+    frames = path_frames(v, const((0, 0.4), 200))
+    assert set(frames["mode"]) == {"wrapped"}
+    _, runs = split_runs(frames, fps=FPS, params=PARAMS)
+    assert len(runs) == 2 and abs(runs.start_frame.iloc[1] - 80) <= TOL
+    assert runs["mode"].tolist() == ["wrapped", "wrapped"]
+
+
+@pytest.mark.parametrize("turn_deg, n_runs", [(130.0, 2), (60.0, 1)])
+def test_sharp_turn_splits_gentle_does_not(turn_deg, n_runs):
+    a = np.radians(turn_deg)
+    u2 = np.array([np.cos(a), np.sin(a)])
+    v = np.vstack([const((25, 0), 100), const(25 * u2, 100)])
+    p = np.vstack([const((2.2, 0), 100), const(2.2 * u2, 100)])  # pusher throughout
+    _, runs = split_runs(path_frames(v, p), fps=FPS, params=PARAMS)
+    assert len(runs) == n_runs
+    if n_runs == 2:
+        assert abs(runs.start_frame.iloc[1] - 100) <= TOL
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_pull_to_wrapped_transition(seed):
+    v = const((20, 0), 240)
+    p = np.vstack([const((-2.2, 0), 120), const((-0.4, 0), 120)])
+    _, runs = split_runs(path_frames(v, p, seed=seed), fps=FPS, params=PARAMS)
+    assert runs["mode"].tolist() == ["pull", "wrapped"]
+    assert abs(runs.start_frame.iloc[1] - 120) <= TOL
+
+
+def test_push_to_passive():
+    drift = Drift(vx_um_s=0.0, vy_um_s=0.0, sx_um_s=3.0, sy_um_s=3.0, n_tracks=5, n_steps=50)
+    v = np.vstack([const((25, 0), 100), const((0, 0), 100)])
+    frames = path_frames(v, const((2.2, 0), 200), drift=drift)
+    _, runs = split_runs(frames, fps=FPS, params=PARAMS)
+    assert runs["mode"].tolist() == ["push", "passive"]
+    assert abs(runs.start_frame.iloc[1] - 100) <= TOL
+
+
+def labelled(modes, *, frames=None, cell=0, v=(20.0, 0.0)):
+    modes = list(modes)
+    n = len(modes)
+    return pd.DataFrame({"cell_id": cell, "frame": np.arange(n) if frames is None else frames,
+                         "vx_um_s": v[0], "vy_um_s": v[1], "speed_um_s": np.hypot(*v),
+                         "mode": modes})
+
+
+def test_two_frame_flickers_do_not_split():
+    modes = ["push"] * 150
+    for s in (30, 80, 120):
+        modes[s:s + 2] = ["pull", "pull"]
+    modes[60:62] = ["wrapped", "unknown"]
+    out, runs = split_runs(labelled(modes), fps=FPS, params=PARAMS)
+    assert len(runs) == 1 and runs["mode"].iloc[0] == "push"
+    assert runs.mode_agreement.iloc[0] == pytest.approx(142 / 150)
+    assert out.run_id.eq(0).all()
+
+
+def test_persistent_label_change_splits():
+    modes = ["push"] * 50 + ["pull"] * 6 + ["push"] * 50
+    _, runs = split_runs(labelled(modes), fps=FPS, params=PARAMS)
+    assert starts(runs) == [0, 50, 56]
+    assert runs["mode"].tolist() == ["push", "pull", "push"]
+
+
+def test_unknown_stretch_does_not_split():
+    modes = ["push"] * 40 + ["unknown"] * 30 + ["push"] * 40
+    _, runs = split_runs(labelled(modes), fps=FPS, params=PARAMS)
+    assert len(runs) == 1 and runs["mode"].iloc[0] == "push"
+    assert runs.mode_agreement.iloc[0] == pytest.approx(80 / 110)
+
+
+def test_gap_splitting():
+    frames = np.r_[np.arange(0, 100), np.arange(110, 200)]
+    _, runs = split_runs(labelled(["push"] * len(frames), frames=frames), fps=FPS,
+                         params=PARAMS)
+    assert starts(runs) == [0, 110]
+    assert runs.end_frame.tolist() == [99, 199]
+    small = np.r_[np.arange(0, 100), np.arange(102, 200)]  # 2 missing frames: allowed
+    _, runs = split_runs(labelled(["push"] * len(small), frames=small), fps=FPS,
+                         params=PARAMS)
+    assert starts(runs) == [0]
+    assert runs.n_frames.iloc[0] == 200 and runs.n_observed.iloc[0] == 198
+    assert runs.duration_s.iloc[0] == pytest.approx(2.0)
+
+
+def test_short_runs_dropped_and_table_contract():
+    a = labelled(["pull"] * 30, cell=5)
+    b = labelled(["push"] * 2, cell=3)  # too short: no run
+    c = labelled(["unknown"] * 10, cell=1)
+    d = labelled(["push"] * 20 + ["wrapped"] * 20, cell=3, frames=np.arange(10, 50))
+    frames = pd.concat([a, b, d, c], ignore_index=True)
+    frames.loc[len(a):len(a) + 1, "frame"] = [100, 101]  # cell 3: 2 frames then a gap
+    out, runs = split_runs(frames, fps=FPS, params=PARAMS)
+    assert list(runs.columns) == RUN_COLUMNS
+    assert runs.run_id.tolist() == list(range(len(runs)))
+    assert runs.cell_id.tolist() == [1, 3, 3, 5]  # ordered by cell_id, start_frame
+    assert runs["mode"].tolist() == ["unknown", "push", "wrapped", "pull"]
+    assert np.allclose(runs.duration_s, runs.n_frames / FPS)
+    assert out.loc[len(a):len(a) + 1, "run_id"].isna().all()
+    assert str(out.run_id.dtype) == "Int64"
+    assert list(out.index) == list(frames.index)
+    assert runs.mode_agreement.tolist() == [1.0, 1.0, 1.0, 1.0]
+
+
+def test_run_speed_is_mean_speed():
+    f = labelled(["push"] * 20)
+    f["speed_um_s"] = np.linspace(10, 30, 20)
+    _, runs = split_runs(f, fps=FPS, params=PARAMS)
+    assert runs.speed_um_s.iloc[0] == pytest.approx(20.0)
+
+
+def test_smooth_blocks():
+    lab = np.array([0] * 10 + [1] * 2 + [0] * 10 + [1] * 8)
+    assert smooth_blocks(lab, 5).tolist() == [22]
+    assert smooth_blocks(np.array([0, 1, 0, 1, 1, 1, 1, 1, 1]), 5).tolist() == []
+    assert smooth_blocks(np.array([], dtype=int), 5).tolist() == []
