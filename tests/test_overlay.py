@@ -1,0 +1,102 @@
+"""Tests of bacttrack.overlay: frame counts, colours at the cell, formats."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+import tifffile
+from PIL import Image
+
+from bacttrack import overlay
+from bacttrack.errors import InputError
+from bacttrack.plots import mode_rgb
+
+PIX = 0.1
+
+
+def scene(n_frames=12, shape=(30, 50)):
+    """One cell moving right along a row, bundle 1.5 µm behind; push then pull."""
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    red = np.zeros((n_frames, *shape), np.uint16)
+    green = np.zeros_like(red)
+    rows = []
+    for t in range(n_frames):
+        x_px, y_px = 10 + 2 * t, 15
+        red[t] = 100 + 1000 * np.exp(-((xx - x_px) ** 2 + (yy - y_px) ** 2) / 4)
+        green[t] = 100 + 600 * np.exp(-((xx - x_px + 15) ** 2 + (yy - y_px) ** 2) / 6)
+        rows.append({"cell_id": 7, "frame": t, "x_um": x_px * PIX, "y_um": y_px * PIX,
+                     "flag_x_um": (x_px - 15) * PIX, "flag_y_um": y_px * PIX,
+                     "mode": "push" if t < 6 else "pull"})
+    return red, green, pd.DataFrame(rows)
+
+
+def _near(img, xy, rgb, tol=40, radius=1):
+    x, y = xy
+    patch = img[y - radius: y + radius + 1, x - radius: x + radius + 1, :3].astype(int)
+    return (np.abs(patch - np.array(rgb)).sum(axis=-1) < tol).any()
+
+
+def test_tif_overlay_frames_and_mode_colour(tmp_path):
+    red, green, frames = scene()
+    out = overlay.render_overlay(red, green, frames, pixel_size_um=PIX, out=tmp_path / "o.tif",
+                                 scale=3)
+    stack = tifffile.imread(out)
+    assert stack.shape == (12, 90, 150, 3) and stack.dtype == np.uint8
+    for t in (2, 9):
+        mode = "push" if t < 6 else "pull"
+        xy = ((10 + 2 * t) * 3 + 1, 15 * 3 + 1)  # pixel centre after 3x upscale
+        assert _near(stack[t], xy, mode_rgb(mode), tol=6), t
+    # red body and green bundle in their channels, away from the annotations
+    r, g, b = stack[0, 15 * 3 + 1 + 3, 10 * 3 + 1].astype(int)  # inside the ring, below P
+    assert r > 150 and b == 0
+    r, g, b = stack[0, 49, 1].astype(int)  # far left: background
+    assert r < 60 and g < 60
+    assert not list(tmp_path.glob(".*part"))
+
+
+def test_gif_overlay_frame_count_and_colour(tmp_path):
+    red, green, frames = scene()
+    out = overlay.render_overlay(red, green, frames, pixel_size_um=PIX,
+                                 out=tmp_path / "o.gif", frame_range=(2, 10), scale=2)
+    with Image.open(out) as im:
+        assert im.n_frames == 8
+        im.seek(5)  # stack frame 7: pull
+        img = np.asarray(im.convert("RGB"))
+    xy = ((10 + 2 * 7) * 2 + 1, 15 * 2 + 1)
+    assert _near(img, xy, mode_rgb("pull"), tol=40)
+
+
+def test_tail_uses_current_mode_colour():
+    red, green, frames = scene()
+    frames["flag_x_um"] = np.nan  # no arrow: only tail and marker
+    gen = overlay.iter_overlay_frames(red, green, frames, pixel_size_um=PIX, scale=1,
+                                      tail_frames=5, labels=False)
+    imgs = list(gen)
+    img = imgs[8]
+    # tail between frames 4 and 8 (x 18..26 px) along row 15 drawn in pull colour
+    assert _near(img, (20, 15), mode_rgb("pull"), tol=6, radius=0)
+    assert not _near(img, (20, 15), mode_rgb("push"), tol=30, radius=0)
+
+
+def test_bad_format_and_mp4_message(tmp_path):
+    red, green, frames = scene(3)
+    with pytest.raises(InputError, match="unknown overlay format"):
+        overlay.render_overlay(red, green, frames, pixel_size_um=PIX, out=tmp_path / "o.avi")
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        with pytest.raises(InputError, match="mp4 needs ffmpeg"):
+            overlay.render_overlay(red, green, frames, pixel_size_um=PIX,
+                                   out=tmp_path / "o.mp4")
+    with pytest.raises(InputError, match="empty frame range"):
+        overlay.render_overlay(red, green, frames, pixel_size_um=PIX, out=tmp_path / "o.tif",
+                               frame_range=(5, 9))
+    assert not list(tmp_path.iterdir())
+
+
+def test_auto_scale_and_stretch():
+    assert overlay.auto_scale((76, 249)) == 4
+    assert overlay.auto_scale((1000, 1000)) == 1
+    s = overlay.stretch(np.array([0, 50, 100, 200]), (50, 150))
+    assert list(s) == [0, 0, 127, 255]
