@@ -1,0 +1,483 @@
+r"""Time steppers, instability detection, mode detection, ``simulate_flexible`` and sweeps.
+
+Schemes for q̇ = 𝓜(q) Φ(q) + v∞(q) (see :class:`bacttrack.sim.flexible.FlexibleSwimmer`):
+
+``"explicit"``
+    The paper's forward Euler, q ← q ⊕ Δt(𝓜Φ + v∞), matrix-free.  Stable only for
+    Δt ≲ 2/λ_max(𝓜H) (H the Hessian of the elastic energy): stretch/shear modes of one
+    mesh cell set it (≈ 1e-8–1e-7 s).
+``"semi-implicit"``
+    Linearly implicit (Rosenbrock–Euler) step with the mobility frozen over the step and
+    the elastic forces linearised, Φ(q ⊕ Δq) ≈ Φ(q) − H Δq:
+
+    .. math::
+       (I + \theta\,\Delta t\,\mathcal M H)\,\Delta q
+       = \Delta t\,(\mathcal M\Phi + v_\infty),
+
+    θ = 1 (default: Rosenbrock–Euler, L-stable, first order) or θ = ½ (linearised
+    trapezoid, second order, ~10x more accurate on short runs but stiff modes are not
+    damped, so it fails earlier in violent transients).  H comes from coloured finite
+    differences of the exact gradient (all stretch, shear, bend and twist terms, the
+    attachment and the repulsion), so the whole elastic operator is implicit; the motor
+    torque and the background flow are explicit.
+
+Instability detection after every step: non-finite values, a shear/stretch strain beyond
+``max_strain`` (default 0.1), a hinge deviating by more than ``max_hinge_rad`` from its
+intrinsic angle, or elastic energy growing tenfold above its running maximum.  A
+:class:`SimulationUnstable` is raised with the step to use; no NaN row is ever returned.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, fields
+from itertools import product
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+
+from .flexible import FlexibleParams, FlexibleSwimmer, SwimmerState, detect_mode
+
+__all__ = [
+    "SimulationUnstable",
+    "explicit_step",
+    "semi_implicit_step",
+    "positive_part",
+    "stable_explicit_dt",
+    "run",
+    "simulate_flexible",
+    "sweep",
+    "plot_mode_map",
+    "COLUMNS",
+]
+
+COLUMNS = ["time_s", "x_um", "y_um", "z_um", "axis_x", "axis_y", "axis_z", "motor_rate_hz",
+           "p_len_um", "mode"]
+SCHEMES = ("explicit", "semi-implicit")
+
+
+class SimulationUnstable(RuntimeError):
+    """Raised when a time step blows up; ``suggested_dt`` holds the step to use."""
+
+    def __init__(self, message: str, *, step: int, time_s: float, suggested_dt: float) -> None:
+        super().__init__(message)
+        self.step = step
+        self.time_s = time_s
+        self.suggested_dt = suggested_dt
+
+
+def explicit_step(sw: FlexibleSwimmer, s: SwimmerState, dt: float) -> SwimmerState:
+    """One forward-Euler step (the paper's scheme)."""
+    return sw.advance(s, dt * sw.velocity(s))
+
+
+def positive_part(h: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Positive semi-definite part of a symmetric matrix (negative eigenvalues set to 0)."""
+    lam, vec = np.linalg.eigh(h)
+    return (vec * np.clip(lam, 0.0, None)) @ vec.T
+
+
+def semi_implicit_step(sw: FlexibleSwimmer, s: SwimmerState, dt: float,
+                       *, theta: float = 1.0, clip: bool = False) -> SwimmerState:
+    """One linearly implicit step ``(I + θΔt𝓜H₊)Δq = Δt(𝓜Φ + v∞)``.
+
+    ``H`` is the exact Jacobian of the elastic gradient along the update map
+    ``q ⊕ Δq`` (not symmetrised: away from equilibrium the rotation parametrisation makes
+    it slightly non-symmetric).  ``clip=True`` replaces it by the positive part of its
+    symmetric part (experimental; the geometric-stiffness directions then become explicit,
+    which is *not* stable at large steps).
+    """
+    m, vinf = sw.mobility(s)
+    phi = sw.forces(s)
+    h = sw.hessian(s, symmetric=False)
+    if clip:
+        h = positive_part(h)
+    a = np.eye(sw.ndof) + (theta * dt) * (m @ h)
+    dq = np.linalg.solve(a, dt * (m @ phi + vinf))
+    return sw.advance(s, dq)
+
+
+def stable_explicit_dt(sw: FlexibleSwimmer, s: SwimmerState) -> float:
+    """Linear stability limit 2/λ_max(𝓜H) of forward Euler at state ``s`` (s)."""
+    m, _ = sw.mobility(s)
+    lam = np.linalg.eigvals(m @ sw.hessian(s))
+    lmax = float(np.max(np.abs(lam)))
+    return 2.0 / lmax if lmax > 0 else math.inf
+
+
+def _round_down(x: float) -> float:
+    if not np.isfinite(x) or x <= 0:
+        return x
+    e = math.floor(math.log10(x))
+    return math.floor(x / 10**e) * 10**e
+
+
+def run(
+    params: FlexibleParams,
+    *,
+    duration_s: float,
+    dt_s: float,
+    scheme: str = "semi-implicit",
+    output_interval_s: float | None = None,
+    theta: float = 1.0,
+    max_strain: float = 0.1,
+    max_hinge_rad: float = 1.2,
+    state: SwimmerState | None = None,
+    keep_states: bool = False,
+    wall_limit_s: float | None = None,
+) -> tuple[pd.DataFrame, SwimmerState, dict[str, Any]]:
+    """Integrate the flexible swimmer.
+
+    Parameters
+    ----------
+    params : FlexibleParams
+    duration_s : float
+        Simulated time (s).
+    dt_s : float
+        Time step (s).
+    scheme : {"explicit", "semi-implicit"}
+    output_interval_s : float, optional
+        Sampling interval of the returned table (default: duration/100, at least one step).
+    theta : float, optional
+        Implicitness of the semi-implicit scheme.
+    max_strain, max_hinge_rad : float, optional
+        Instability bounds.
+    state : SwimmerState, optional
+        Initial state (default :meth:`FlexibleSwimmer.initial_state`).
+    keep_states : bool, optional
+        Also return the sampled states in ``info["states"]``.
+    wall_limit_s : float, optional
+        Stop early (``info["truncated"] = True``) after this much wall time.
+
+    Returns
+    -------
+    table : DataFrame
+        CONTRACT columns (see :data:`COLUMNS`).
+    final : SwimmerState
+    info : dict
+        ``steps``, ``wall_s``, ``cost_per_step_s``, ``truncated``, optional ``states``.
+
+    Raises
+    ------
+    SimulationUnstable
+        With the suggested step in the message.
+    ValueError
+        For invalid parameters.
+    """
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
+    if not (np.isfinite(duration_s) and duration_s > 0):
+        raise ValueError("duration_s must be positive")
+    if not (np.isfinite(dt_s) and dt_s > 0):
+        raise ValueError("dt_s must be positive")
+    if not params.mu > 0:
+        raise ValueError("viscosity mu must be positive")
+    sw = FlexibleSwimmer(params)
+    s = sw.initial_state() if state is None else state.copy()
+    s0 = s.copy()
+    nsteps = max(1, int(round(duration_s / dt_s)))
+    out_dt = output_interval_s if output_interval_s else duration_s / 100
+    every = max(1, int(round(out_dt / dt_s)))
+    rows: list[dict[str, Any]] = []
+    states: list[SwimmerState] = []
+    e_floor = params.a_bend * (params.kappa[0] ** 2 + params.kappa[2] ** 2) * params.length_um
+    e_max = max(sw.energy(s), e_floor)
+    last_angle, last_t = s.motor_angle, 0.0
+
+    def sample(k: int, st: SwimmerState) -> None:
+        nonlocal last_angle, last_t
+        t = k * dt_s
+        ob = sw.observables(st)
+        rate = (st.motor_angle - last_angle) / (2 * np.pi * (t - last_t)) if t > last_t else 0.0
+        last_angle, last_t = st.motor_angle, t
+        mode = detect_mode(ob["p_len_um"], ob["proj_um"], params.torque_nnm,
+                           body_length_um=params.body_length_um)
+        rows.append({"time_s": t, **{c: ob[c] for c in COLUMNS[1:7]},
+                     "motor_rate_hz": rate, "p_len_um": ob["p_len_um"], "mode": mode})
+        if keep_states:
+            states.append(st.copy())
+
+    sample(0, s)
+    t0 = time.perf_counter()
+    truncated = False
+    k = 0
+    for k in range(1, nsteps + 1):
+        if scheme == "explicit":
+            s_new = explicit_step(sw, s, dt_s)
+        else:
+            s_new = semi_implicit_step(sw, s, dt_s, theta=theta)
+        reason = None
+        if not (np.all(np.isfinite(s_new.x)) and np.all(np.isfinite(s_new.q))
+                and np.all(np.isfinite(s_new.c)) and np.all(np.isfinite(s_new.r))):
+            reason = "non-finite state"
+        else:
+            strain, hinge = sw.strain_measures(s_new)
+            en = sw.energy(s_new)
+            if strain > max_strain:
+                reason = f"strain {strain:.3g} beyond bound {max_strain}"
+            elif hinge > max_hinge_rad:
+                reason = f"hinge angle deviation {hinge:.3g} rad beyond {max_hinge_rad}"
+            elif en > 10 * e_max:
+                reason = f"elastic energy grew from {e_max:.3g} to {en:.3g}"
+            else:
+                e_max = max(e_max, en)
+        if reason is not None:
+            if scheme == "explicit":
+                sug = _round_down(0.5 * stable_explicit_dt(sw, s0))
+                hint = f"use dt <= {sug:.1e} s (or scheme='semi-implicit')"
+            else:
+                sug = _round_down(dt_s / 4)
+                hint = f"use dt <= {sug:.1e} s"
+            raise SimulationUnstable(
+                f"numerical instability with scheme {scheme!r}, dt = {dt_s:.3g} s at step {k} "
+                f"(t = {k * dt_s:.4g} s): {reason}; {hint}",
+                step=k, time_s=k * dt_s, suggested_dt=sug)
+        s = s_new
+        if k % every == 0 or k == nsteps:
+            sample(k, s)
+        if wall_limit_s is not None and time.perf_counter() - t0 > wall_limit_s:
+            truncated = True
+            if k % every != 0:
+                sample(k, s)
+            break
+    wall = time.perf_counter() - t0
+    info: dict[str, Any] = {"steps": k, "wall_s": wall, "cost_per_step_s": wall / max(k, 1),
+                            "truncated": truncated}
+    if keep_states:
+        info["states"] = states
+    return pd.DataFrame(rows, columns=COLUMNS), s, info
+
+
+_PARAM_NAMES = {f.name for f in fields(FlexibleParams)}
+
+
+def default_dt(scheme: str, mu: float, ds_um: float) -> float:
+    """Default step: explicit ~ half the linear limit scaling (μ Δs ε); semi-implicit set by
+    accuracy of the motor rotation (scales with μ)."""
+    from .kernels import WATER_MU
+
+    if scheme == "explicit":
+        return 2e-8 * (mu / 1e-4) * (ds_um / 0.0303) ** 2 * 2.5
+    return 2e-5 * (mu / WATER_MU)
+
+
+def simulate_flexible(
+    *,
+    torque_nnm: float,
+    shear_per_s: float = 0.0,
+    phase_deg: float = 0.0,
+    duration_s: float = 0.1,
+    mu: float | None = None,
+    ds_um: float = 0.1,
+    dt_s: float | None = None,
+    scheme: str = "semi-implicit",
+    output_interval_s: float | None = None,
+    theta: float = 1.0,
+    max_strain: float = 0.1,
+    **params: Any,
+) -> pd.DataFrame:
+    """Simulate the flexible-flagellum swimmer and return the CONTRACT table.
+
+    Parameters
+    ----------
+    torque_nnm : float
+        Motor torque in nN·nm (negative = CW = pull, positive = push).
+    shear_per_s : float, optional
+        Shear rate γ (1/s).
+    phase_deg : float, optional
+        Initial flagellar phase (degrees).
+    duration_s : float, optional
+        Simulated time (s).
+    mu : float, optional
+        Viscosity g/(µm·s); default water (1e-6).
+    ds_um : float, optional
+        Rod spacing Δs (µm); 0.1 by default (the paper's 0.0303 is supported but ~30x dearer).
+    dt_s : float, optional
+        Time step; default from :func:`default_dt`.
+    scheme : {"semi-implicit", "explicit"}, optional
+    output_interval_s : float, optional
+        Sampling interval (default duration/100).
+    theta, max_strain : float, optional
+        See :func:`run`.
+    **params
+        Any further :class:`~bacttrack.sim.flexible.FlexibleParams` field (``eps_um``,
+        ``n_hook``, ``axis0``, ``body_spacing_um``, …).
+
+    Returns
+    -------
+    DataFrame
+        ``time_s, x_um, y_um, z_um, axis_x, axis_y, axis_z, motor_rate_hz, p_len_um, mode``;
+        ``df.attrs["params"]`` holds every parameter and ``df.attrs["info"]`` the cost.
+    """
+    from .kernels import WATER_MU
+
+    mu = WATER_MU if mu is None else float(mu)
+    unknown = set(params) - _PARAM_NAMES
+    if unknown:
+        raise TypeError(f"unknown parameters: {sorted(unknown)}")
+    p = FlexibleParams(torque_nnm=float(torque_nnm), shear_per_s=float(shear_per_s),
+                       phase_deg=float(phase_deg), mu=mu, ds_um=float(ds_um), **params)
+    dt = default_dt(scheme, mu, ds_um) if dt_s is None else float(dt_s)
+    df, _, info = run(p, duration_s=duration_s, dt_s=dt, scheme=scheme,
+                      output_interval_s=output_interval_s, theta=theta, max_strain=max_strain)
+    meta = asdict(p)
+    meta.update({"duration_s": duration_s, "dt_s": dt, "scheme": scheme, "theta": theta,
+                 "flexible": True})
+    df.attrs["params"] = meta
+    df.attrs["info"] = info
+    return df
+
+
+_GRID_KEYS = {"torque": "torque_nnm", "shear": "shear_per_s", "phase": "phase_deg",
+              "torque_nnm": "torque_nnm", "shear_per_s": "shear_per_s",
+              "phase_deg": "phase_deg"}
+
+
+def _sweep_one(job: dict[str, Any]) -> dict[str, Any]:
+    kw = dict(job)
+    try:
+        df = simulate_flexible(**kw)
+        last = df.iloc[-1]
+        frac = float((df["mode"] == "wrapped").mean())
+        return {"torque_nnm": kw["torque_nnm"], "shear_per_s": kw["shear_per_s"],
+                "phase_deg": kw["phase_deg"], "mode": last["mode"],
+                "p_len_um": float(last["p_len_um"]), "wrapped_fraction": frac,
+                "first_wrapped_s": float(df.loc[df["mode"] == "wrapped", "time_s"].min())
+                if frac > 0 else float("nan"),
+                "x_um": float(last["x_um"]), "y_um": float(last["y_um"]),
+                "z_um": float(last["z_um"]), "error": ""}
+    except Exception as exc:  # noqa: BLE001 - reported per grid point
+        return {"torque_nnm": kw["torque_nnm"], "shear_per_s": kw["shear_per_s"],
+                "phase_deg": kw["phase_deg"], "mode": "error", "p_len_um": float("nan"),
+                "wrapped_fraction": float("nan"), "first_wrapped_s": float("nan"),
+                "x_um": float("nan"), "y_um": float("nan"), "z_um": float("nan"),
+                "error": str(exc).splitlines()[0]}
+
+
+def parse_grid(text: str) -> dict[str, list[float]]:
+    """Parse ``"torque=-2,-3,-4;shear=0,20;phase=0,90"`` (``;`` or whitespace between keys,
+    ``a:b:n`` for ``n`` evenly spaced values)."""
+    grid: dict[str, list[float]] = {}
+    for part in text.replace(";", " ").split():
+        key, _, vals = part.partition("=")
+        if key not in _GRID_KEYS or not vals:
+            raise ValueError(f"bad sweep item {part!r}; keys: torque, shear, phase")
+        if vals.count(":") == 2:
+            a, b, n = vals.split(":")
+            values = list(np.linspace(float(a), float(b), int(n)))
+        else:
+            values = [float(v) for v in vals.split(",") if v]
+        grid[_GRID_KEYS[key]] = [float(v) for v in values]
+    return grid
+
+
+def sweep(
+    grid: dict[str, list[float]],
+    *,
+    workers: int = 2,
+    out_csv: str | Path | None = None,
+    out_png: str | Path | None = None,
+    **kwargs: Any,
+) -> pd.DataFrame:
+    """Run a grid of flexible simulations in parallel processes.
+
+    Parameters
+    ----------
+    grid : dict
+        Keys ``torque``/``shear``/``phase`` (or the ``*_nnm``/``*_per_s``/``*_deg`` names)
+        to lists of values; missing keys use the single defaults (τ −4, γ 0, φ 0).
+    workers : int, optional
+        Processes (``ProcessPoolExecutor``); 1 runs serially.
+    out_csv, out_png : path, optional
+        Write the table of final modes and the Figure-6D-style map.
+    **kwargs
+        Passed to :func:`simulate_flexible` (``duration_s``, ``dt_s``, ``mu``, ``ds_um`` …).
+
+    Returns
+    -------
+    DataFrame
+        One row per grid point: ``torque_nnm, shear_per_s, phase_deg, mode, p_len_um,
+        wrapped_fraction, first_wrapped_s, x_um, y_um, z_um, error``.
+    """
+    g = {_GRID_KEYS[k]: list(v) for k, v in grid.items()}
+    torques = g.get("torque_nnm", [-4.0])
+    shears = g.get("shear_per_s", [0.0])
+    phases = g.get("phase_deg", [0.0])
+    jobs = [dict(kwargs, torque_nnm=t, shear_per_s=s, phase_deg=p)
+            for t, s, p in product(torques, shears, phases)]
+    if workers <= 1 or len(jobs) == 1:
+        res = [_sweep_one(j) for j in jobs]
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as ex:
+            res = list(ex.map(_sweep_one, jobs))
+    table = pd.DataFrame(res)
+    table.attrs["params"] = {k: v for k, v in kwargs.items()}
+    if out_csv is not None:
+        table.to_csv(out_csv, index=False)
+        Path(str(out_csv) + ".json").write_text(json.dumps(
+            {"grid": g, **{k: v for k, v in kwargs.items()
+                           if isinstance(v, (int, float, str, bool, type(None)))}}, indent=1))
+    if out_png is not None:
+        plot_mode_map(table, out_png)
+    return table
+
+
+def mode_summary(table: pd.DataFrame) -> pd.DataFrame:
+    """Per (|τ|, γ): ``wrapped`` if all phases wrap, ``pull`` if none, else ``either``."""
+    t = table[table["mode"] != "error"].copy()
+    t["abs_torque"] = t["torque_nnm"].abs()
+    agg = t.groupby(["abs_torque", "shear_per_s"])["mode"].agg(
+        lambda m: "wrapped" if (m == "wrapped").all() else (
+            "either" if (m == "wrapped").any() else m.iloc[0]))
+    return agg.rename("outcome").reset_index()
+
+
+def critical_torque(table: pd.DataFrame) -> pd.DataFrame:
+    """Smallest |τ| at which every phase wraps and largest |τ| at which none does, per γ."""
+    summ = mode_summary(table)
+    rows = []
+    for g, sub in summ.groupby("shear_per_s"):
+        wr = sub.loc[sub["outcome"] == "wrapped", "abs_torque"]
+        nw = sub.loc[sub["outcome"] != "wrapped", "abs_torque"]
+        rows.append({"shear_per_s": g,
+                     "max_abs_torque_not_wrapped": float(nw.max()) if len(nw) else float("nan"),
+                     "min_abs_torque_wrapped": float(wr.min()) if len(wr) else float("nan")})
+    return pd.DataFrame(rows)
+
+
+def plot_mode_map(table: pd.DataFrame, path: str | Path, *, title: str | None = None) -> Path:
+    """Figure-6D-style map: |τ| vs γ, circles wrapped, crosses pull, triangles either."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    summ = mode_summary(table)
+    fig, ax = plt.subplots(figsize=(4.5, 3.6))
+    style = {"wrapped": ("o", "tab:blue"), "pull": ("x", "tab:red"), "push": ("+", "tab:green"),
+             "either": ("^", "tab:purple")}
+    for outcome, (mk, col) in style.items():
+        sub = summ[summ["outcome"] == outcome]
+        if len(sub):
+            kw = {"facecolors": "none", "edgecolors": col} if mk in "o^" else {"c": col}
+            ax.scatter(sub["shear_per_s"], sub["abs_torque"], marker=mk, s=60, label=outcome, **kw)
+    ax.set_xlabel("shear rate γ (1/s)")
+    ax.set_ylabel("|τ| (nN·nm)")
+    ax.legend(frameon=False, fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _state_vector(s: SwimmerState) -> NDArray[np.float64]:
+    return np.concatenate([s.x.ravel(), s.c, s.r.ravel()])

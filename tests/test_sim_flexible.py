@@ -1,0 +1,127 @@
+"""Tests of the flexible swimmer coupling, steppers, mode detection and sweeps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bacttrack.sim.flexible import FlexibleParams, FlexibleSwimmer, detect_mode
+from bacttrack.sim.steppers import (
+    COLUMNS,
+    SimulationUnstable,
+    explicit_step,
+    parse_grid,
+    run,
+    semi_implicit_step,
+    simulate_flexible,
+    stable_explicit_dt,
+    sweep,
+)
+
+TINY = dict(ds_um=0.25, length_um=2.0, body_spacing_um=0.35, taper_um=0.3)
+AGREE_RTOL = 0.01  # stable vs explicit scheme, relative to the displacement
+
+
+def _tiny(**kw):
+    return FlexibleParams(**{**TINY, "torque_nnm": -3.0, "shear_per_s": 20.0, **kw})
+
+
+def test_energy_gradient_of_coupled_system():
+    sw = FlexibleSwimmer(_tiny())
+    rng = np.random.default_rng(1)
+    s = sw.advance(sw.initial_state(), 0.01 * rng.standard_normal(sw.ndof))
+    g = sw.gradient(s)
+    h = 1e-6
+    num = np.array([(sw.energy(sw.advance(s, h * e)) - sw.energy(sw.advance(s, -h * e))) / (2 * h)
+                    for e in np.eye(sw.ndof)])
+    assert np.abs(num - g).max() < 1e-6 * np.abs(g).max()
+
+
+def test_mobility_symmetric_positive_and_matches_matrix_free():
+    sw = FlexibleSwimmer(_tiny())
+    s = sw.initial_state()
+    m, vinf = sw.mobility(s)
+    assert np.allclose(m, m.T, rtol=0, atol=1e-9 * np.abs(m).max())
+    assert np.linalg.eigvalsh(m).min() > -1e-12 * np.abs(m).max()
+    phi = sw.forces(s)
+    v = sw.velocity(s, phi)
+    assert np.abs(m @ phi + vinf - v).max() < 1e-9 * np.abs(v).max()
+
+
+def test_free_swimmer_exerts_zero_net_force_and_torque_on_fluid():
+    sw = FlexibleSwimmer(_tiny())
+    rng = np.random.default_rng(2)
+    s = sw.advance(sw.initial_state(), 0.01 * rng.standard_normal(sw.ndof))
+    phi = sw.forces(s)
+    _, g = sw.velocity(s, phi, return_body_forces=True)
+    n = sw.n
+    f = phi[: 3 * n].reshape(n, 3)
+    tq = phi[3 * n: sw.nf].reshape(n - 1, 3)
+    b = s.c + sw.zb @ s.r.T
+    scale = np.abs(f).max()
+    assert np.abs(f.sum(0) + g.sum(0)).max() < 1e-12 * scale
+    torque = np.cross(s.x, f).sum(0) + tq.sum(0) + np.cross(b, g).sum(0)
+    assert np.abs(torque).max() < 1e-12 * scale
+
+
+def test_stable_scheme_agrees_with_explicit_within_one_percent():
+    p = _tiny()
+    sw = FlexibleSwimmer(p)
+    s0 = sw.initial_state()
+    dt_e = 0.5 * stable_explicit_dt(sw, s0)
+    t_end = 400 * dt_e
+    s = s0
+    for _ in range(400):
+        s = explicit_step(sw, s, dt_e)
+    ref = s
+    dt_s = t_end / 10  # 40x the explicit step
+    s = s0
+    for _ in range(10):
+        s = semi_implicit_step(sw, s, dt_s, theta=0.5)
+    disp = np.linalg.norm(ref.x - s0.x)
+    assert np.linalg.norm(s.x - ref.x) < AGREE_RTOL * disp
+    assert np.linalg.norm(s.c - ref.c) < AGREE_RTOL * np.linalg.norm(ref.c - s0.c) + 1e-9
+
+
+def test_instability_detected_with_suggested_step():
+    p = _tiny()
+    sw = FlexibleSwimmer(p)
+    dt_bad = 20 * stable_explicit_dt(sw, sw.initial_state())
+    with pytest.raises(SimulationUnstable) as err:
+        run(p, duration_s=200 * dt_bad, dt_s=dt_bad, scheme="explicit")
+    msg = str(err.value)
+    assert "use dt <=" in msg
+    assert f"{err.value.suggested_dt:.1e}" in msg
+    assert err.value.suggested_dt < dt_bad / 10
+
+
+def test_detect_mode():
+    assert detect_mode(2.9, -2.8, -2.0) == "pull"
+    assert detect_mode(2.9, -2.8, 2.0) == "push"
+    assert detect_mode(1.0, -1.0, -4.0) == "wrapped"
+    assert detect_mode(1.5, 0.8, -4.0) == "wrapped"  # beside the body
+
+
+def test_simulate_flexible_contract_columns(tmp_path):
+    df = simulate_flexible(torque_nnm=-2.0, shear_per_s=10.0, duration_s=2e-4, dt_s=2e-5,
+                           **TINY)
+    assert list(df.columns) == COLUMNS
+    assert len(df) >= 5
+    num = df.drop(columns="mode").to_numpy(float)
+    assert np.all(np.isfinite(num))
+    assert set(df["mode"]) <= {"pull", "push", "wrapped"}
+    assert df["mode"].iloc[0] == "pull"
+    assert np.allclose(np.linalg.norm(df[["axis_x", "axis_y", "axis_z"]].to_numpy(), axis=1), 1)
+    assert df.attrs["params"]["torque_nnm"] == -2.0
+    with pytest.raises(ValueError):
+        simulate_flexible(torque_nnm=-2.0, duration_s=-1.0, **TINY)
+
+
+def test_sweep_table_and_map(tmp_path):
+    grid = parse_grid("torque=-2,-4;shear=0;phase=0")
+    assert grid == {"torque_nnm": [-2.0, -4.0], "shear_per_s": [0.0], "phase_deg": [0.0]}
+    png = tmp_path / "map.png"
+    table = sweep(grid, workers=2, out_csv=tmp_path / "modes.csv", out_png=png,
+                  duration_s=1e-4, dt_s=2e-5, **TINY)
+    assert len(table) == 2 and set(table["mode"]) <= {"pull", "wrapped"}
+    assert png.stat().st_size > 1000 and (tmp_path / "modes.csv").exists()
