@@ -150,8 +150,10 @@ class LinkParams(_Params):
     """Crocker–Grier linking (trackpy) of one channel."""
 
     section: ClassVar[str] = "link"
-    # largest speed in the lab frame (swimming + drift); search range = max_speed / fps
-    max_speed_um_s: float = 120.0
+    # largest speed relative to the prediction (the lab frame when no drift is given:
+    # swimming + drift); search range = max_speed / fps. 150 µm/s: the real recording's
+    # swimmer drifts at ~70 µm/s, and a one-frame gap (memory) then needs 1.4 µm.
+    max_speed_um_s: float = 150.0
     memory_frames: int = 3
     min_track_frames: int = 5
     predictive: bool = True  # link in the co-moving frame when a drift velocity is given
