@@ -1,0 +1,202 @@
+"""The ``simulate`` click command (added to the ``bacttrack`` group by the CLI module)."""
+
+from __future__ import annotations
+
+import importlib
+import time
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+import pandas as pd
+
+from .geometry import DEFAULT_EPS_UM, DEFAULT_SPACING_UM, make_swimmer
+from .kernels import WATER_MU
+from .rigid import RigidModel, SimulationError, integrate
+
+__all__ = ["simulate", "run_rigid", "DEFAULT_TORQUE_NNM"]
+
+DEFAULT_TORQUE_NNM = {"push": 2.0, "pull": -2.0, "wrapped": -4.0}
+
+
+def _check_params(mode: str, torque: float, shear: float, duration: float, viscosity: float,
+                  phases: int | None, fps: float, spacing: float) -> None:
+    if not np.isfinite(duration) or duration <= 0:
+        raise click.BadParameter(f"must be positive, got {duration:g}", param_hint="--duration")
+    if not np.isfinite(viscosity) or viscosity <= 0:
+        raise click.BadParameter(f"must be positive, got {viscosity:g}", param_hint="--viscosity")
+    if not np.isfinite(shear):
+        raise click.BadParameter("must be finite", param_hint="--shear")
+    if not np.isfinite(torque) or torque == 0:
+        raise click.BadParameter("must be finite and non-zero", param_hint="--torque")
+    if mode == "push" and torque < 0:
+        raise click.BadParameter(
+            f"push needs a positive (counter-clockwise) torque, got {torque:g}",
+            param_hint="--torque",
+        )
+    if mode in ("pull", "wrapped") and torque > 0:
+        raise click.BadParameter(
+            f"{mode} needs a negative (clockwise) torque, got {torque:g}", param_hint="--torque"
+        )
+    if phases is not None and phases < 1:
+        raise click.BadParameter("must be at least 1", param_hint="--phases")
+    if not np.isfinite(fps) or fps <= 0:
+        raise click.BadParameter("must be positive", param_hint="--fps")
+    if not np.isfinite(spacing) or spacing <= 0 or spacing > 0.5:
+        raise click.BadParameter("must be in (0, 0.5] µm", param_hint="--spacing")
+
+
+def run_rigid(
+    *,
+    mode: str = "push",
+    torque_nnm: float | None = None,
+    shear: float = 3.0,
+    phases_deg: list[float] | tuple[float, ...] = (0.0,),
+    duration: float = 0.8,
+    viscosity: float = WATER_MU,
+    spacing_um: float = DEFAULT_SPACING_UM,
+    eps_um: float = DEFAULT_EPS_UM,
+    out_dt: float = 0.01,
+    dt: float | None = None,
+    rtol: float = 1e-7,
+    n_phase_table: int = 0,
+) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Simulate the rigid swimmer for one or several initial phases.
+
+    Returns
+    -------
+    table : DataFrame
+        ``time_s, x_um, y_um, z_um, axis_x, axis_y, axis_z, motor_rate_hz, phase_deg``.
+    info : dict
+        Every parameter and the geometry, for the sidecar.
+    """
+    tau = DEFAULT_TORQUE_NNM[mode] if torque_nnm is None else float(torque_nnm)
+    t0 = time.perf_counter()
+    sw = make_swimmer(mode, spacing_um=spacing_um, eps_um=eps_um)
+    model = RigidModel.from_swimmer(sw, mu=viscosity, n_phases=n_phase_table).prepare()
+    t_prep = time.perf_counter() - t0
+    tables = []
+    for ph in phases_deg:
+        tr = integrate(model, torque_nnm=tau, shear=shear, duration=duration, phase_deg=ph,
+                       out_dt=out_dt, dt=dt, rtol=rtol)
+        tables.append(
+            pd.DataFrame(
+                {
+                    "time_s": tr.t,
+                    "x_um": tr.centre[:, 0],
+                    "y_um": tr.centre[:, 1],
+                    "z_um": tr.centre[:, 2],
+                    "axis_x": tr.axis[:, 0],
+                    "axis_y": tr.axis[:, 1],
+                    "axis_z": tr.axis[:, 2],
+                    "motor_rate_hz": tr.motor_rate / (2 * np.pi),
+                    "phase_deg": float(ph),
+                }
+            )
+        )
+    table = pd.concat(tables, ignore_index=True)
+    num = table.drop(columns=["phase_deg"]).to_numpy(float)
+    if not np.all(np.isfinite(num)):
+        raise SimulationError("non-finite values in the trajectory")
+    info = {
+        "model": "rigid",
+        "mode": mode,
+        "torque_nnm": tau,
+        "shear_per_s": shear,
+        "phases_deg": list(map(float, phases_deg)),
+        "duration_s": duration,
+        "viscosity_g_um_s": viscosity,
+        "units": "µm, s, g (force nN, torque 1000 nN·nm in code units)",
+        "flow": "u = (0, shear*z, 0), zero in the focal plane z = 0",
+        "initial_axis": [0.0, 1.0, 0.0],
+        "output_interval_s": out_dt,
+        "dt_s": dt,
+        "rtol": rtol,
+        "phase_table": n_phase_table,
+        "body_eps_um": model.eps_body,
+        "geometry": sw.info,
+        "wall_time_prepare_s": t_prep,
+        "wall_time_total_s": time.perf_counter() - t0,
+    }
+    return table, info
+
+
+@click.command("simulate")
+@click.option("--mode", type=click.Choice(["push", "pull", "wrapped"]), default="push",
+              show_default=True, help="Swimming configuration.")
+@click.option("--torque", "torque", type=float, default=None, metavar="NNM",
+              help="Motor torque in nN·nm (+ = CCW). Default 2.0 push, -2.0 pull, -4.0 wrapped.")
+@click.option("--shear", type=float, default=3.0, show_default=True, metavar="PER_S",
+              help="Shear rate γ of u = (0, γz, 0), 1/s.")
+@click.option("--phase", type=float, default=0.0, show_default=True, metavar="DEG",
+              help="Initial flagellar phase (degrees).")
+@click.option("--phases", type=int, default=None, metavar="N",
+              help="Run N initial phases evenly spread over 360° (adds phase_deg).")
+@click.option("--duration", type=float, default=0.8, show_default=True, metavar="S",
+              help="Simulated time (s).")
+@click.option("--viscosity", type=float, default=WATER_MU, show_default=True,
+              help="Viscosity in g/(µm·s); water = 1e-6 (the paper's table: 1e-4).")
+@click.option("--spacing", type=float, default=DEFAULT_SPACING_UM, show_default=True,
+              help="Point spacing on the body (µm); the filament uses half of it.")
+@click.option("--fps", type=float, default=100.0, show_default=True,
+              help="Output sampling rate (1/s), also used by --as-frames.")
+@click.option("--dt", type=float, default=None,
+              help="Fixed RK4 step (s); default adaptive Dormand–Prince.")
+@click.option("--flexible", is_flag=True, help="Kirchhoff-rod flagellum (part 2).")
+@click.option("--as-frames", "as_frames", type=click.Path(file_okay=False), default=None,
+              help="Also write DIR/frames.csv and DIR/runs.csv (projected, for `bacttrack stats`).")
+@click.option("--out", "out", type=click.Path(dir_okay=False), required=True,
+              help="Output CSV (a FILE.json sidecar records every parameter).")
+def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, fps, dt,
+             flexible, as_frames, out) -> None:
+    """Simulate a P. putida model swimmer (regularized Stokeslets) in shear flow."""
+    from bacttrack._io import write_csv, write_json  # local: keeps the module import light
+
+    tau = DEFAULT_TORQUE_NNM[mode] if torque is None else torque
+    _check_params(mode, tau, shear, duration, viscosity, phases, fps, spacing)
+    if dt is not None and not (np.isfinite(dt) and dt > 0):
+        raise click.BadParameter("must be positive", param_hint="--dt")
+    phase_list = [phase] if phases is None else list(phase + 360.0 * np.arange(phases) / phases)
+    if flexible:
+        try:
+            mod = importlib.import_module("bacttrack.sim.flexible")
+            sim_flex = mod.simulate_flexible
+        except (ImportError, AttributeError) as exc:
+            raise click.UsageError("--flexible is not available yet") from exc
+        tables = []
+        for ph in phase_list:
+            tb = sim_flex(torque_nnm=tau, shear_per_s=shear, phase_deg=float(ph),
+                          duration_s=duration, mu=viscosity, output_interval_s=1.0 / fps)
+            if phases is not None:
+                tb["phase_deg"] = float(ph)
+            tables.append(tb)
+        table = pd.concat(tables, ignore_index=True)
+        info = {"model": "flexible", "mode": mode, "torque_nnm": tau, "shear_per_s": shear,
+                "phases_deg": phase_list, "duration_s": duration, "viscosity_g_um_s": viscosity}
+    else:
+        try:
+            table, info = run_rigid(mode=mode, torque_nnm=tau, shear=shear,
+                                    phases_deg=phase_list, duration=duration,
+                                    viscosity=viscosity, spacing_um=spacing, out_dt=1.0 / fps,
+                                    dt=dt)
+        except SimulationError as exc:
+            raise click.ClickException(f"simulation failed: {exc}") from exc
+        if phases is None:
+            table = table.drop(columns=["phase_deg"])
+    out_path = Path(out)
+    write_csv(table, out_path)
+    write_json(info, out_path.with_suffix(".json"))
+    if as_frames is not None:
+        from .project import to_frames
+
+        fr, ru = [], []
+        groups = table.groupby("phase_deg", sort=True) if "phase_deg" in table else [(phase, table)]
+        for i, (_, tb) in enumerate(groups):
+            f, r = to_frames(tb, fps=fps, cell_id=i, mode=mode)
+            fr.append(f)
+            ru.append(r)
+        d = Path(as_frames)
+        write_csv(pd.concat(fr, ignore_index=True), d / "frames.csv")
+        write_csv(pd.concat(ru, ignore_index=True), d / "runs.csv")
+    click.echo(f"wrote {out_path} ({len(table)} rows)", err=True)

@@ -1,0 +1,111 @@
+"""The ``simulate`` click command (run on the command object directly)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from bacttrack.sim.command import simulate
+from bacttrack.sim.project import signed_angle_deg, to_frames
+
+FAST = ["--spacing", "0.2", "--duration", "0.05"]
+COLUMNS = ["time_s", "x_um", "y_um", "z_um", "axis_x", "axis_y", "axis_z", "motor_rate_hz"]
+
+
+def _run(args):
+    return CliRunner().invoke(simulate, args, catch_exceptions=False)
+
+
+def test_push_writes_csv_and_sidecar(tmp_path):
+    out = tmp_path / "push.csv"
+    res = _run(["--mode", "push", *FAST, "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    df = pd.read_csv(out)
+    assert list(df.columns) == COLUMNS
+    assert np.all(np.isfinite(df.to_numpy()))
+    assert len(df) == 6  # 0.05 s at 100 fps, both ends
+    np.testing.assert_allclose(np.linalg.norm(df[["axis_x", "axis_y", "axis_z"]], axis=1), 1,
+                               atol=1e-5)
+    assert (df.motor_rate_hz > 0).all()
+    side = json.loads(out.with_suffix(".json").read_text())
+    assert side["torque_nnm"] == 2.0 and side["shear_per_s"] == 3.0
+    assert side["viscosity_g_um_s"] == 1e-6
+    assert side["geometry"]["spacing_um"] == 0.2
+
+
+def test_phases_and_frames(tmp_path):
+    out = tmp_path / "pull.csv"
+    fr = tmp_path / "frames"
+    res = _run(["--mode", "pull", *FAST, "--phases", "3", "--as-frames", str(fr),
+                "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    df = pd.read_csv(out)
+    assert sorted(df.phase_deg.unique()) == [0.0, 120.0, 240.0]
+    assert (df.motor_rate_hz < 0).all()
+    frames = pd.read_csv(fr / "frames.csv")
+    runs = pd.read_csv(fr / "runs.csv")
+    assert set(frames.cell_id) == {0, 1, 2}
+    for col in ["cell_id", "frame", "time_s", "x_um", "y_um", "flag_x_um", "flag_y_um",
+                "p_len_um", "vx_um_s", "vy_um_s", "speed_um_s", "mode", "run_id",
+                "theta_deg", "psi_deg"]:
+        assert col in frames.columns
+    assert (frames["mode"] == "pull").all()
+    assert list(runs.columns[:4]) == ["run_id", "cell_id", "mode", "start_frame"]
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--duration", "-1"],
+        ["--viscosity", "0"],
+        ["--mode", "push", "--torque", "-2"],
+        ["--mode", "pull", "--torque", "2"],
+        ["--mode", "wrapped", "--torque", "4"],
+        ["--phases", "0"],
+        ["--mode", "sideways"],
+    ],
+)
+def test_bad_parameters_exit_2(tmp_path, args):
+    out = tmp_path / "x.csv"
+    res = CliRunner().invoke(simulate, [*args, "--out", str(out)])
+    assert res.exit_code == 2
+    assert not out.exists()
+    err = [ln for ln in res.output.splitlines() if ln.startswith("Error")]
+    assert len(err) == 1
+
+
+def test_unstable_step_exit_1_no_file(tmp_path):
+    out = tmp_path / "x.csv"
+    res = CliRunner().invoke(simulate, [*FAST, "--duration", "0.3", "--dt", "0.03",
+                                        "--out", str(out)])
+    assert res.exit_code == 1
+    assert "simulation failed" in res.output
+    assert not out.exists()
+
+
+def test_help():
+    res = CliRunner().invoke(simulate, ["--help"])
+    assert res.exit_code == 0 and "--flexible" in res.output
+
+
+def test_angle_convention():
+    # flow +y; a displacement along +x is at atan2(f×a, f·a) = atan2(0*0 - 1*1, 0) = -90°
+    assert signed_angle_deg(np.array([1.0]), np.array([0.0]))[0] == pytest.approx(-90.0)
+    assert signed_angle_deg(np.array([0.0]), np.array([-1.0]))[0] == pytest.approx(180.0)
+
+
+def test_to_frames_straight_swimmer():
+    t = np.linspace(0, 0.5, 51)
+    traj = pd.DataFrame({"time_s": t, "x_um": 0 * t, "y_um": 20 * t, "z_um": 0 * t,
+                         "axis_x": 0 * t, "axis_y": 1 + 0 * t, "axis_z": 0 * t})
+    frames, runs = to_frames(traj, fps=100, mode="push")
+    assert len(frames) == 51
+    np.testing.assert_allclose(frames.speed_um_s, 20, rtol=1e-9)
+    np.testing.assert_allclose(frames.theta_deg.dropna(), 0, atol=1e-9)
+    np.testing.assert_allclose(frames.psi_deg, 0, atol=1e-9)
+    assert frames.theta_deg.isna().sum() == 5  # last ΔT = 0.05 s undefined
+    assert runs.n_frames[0] == 51
