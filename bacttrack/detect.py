@@ -816,4 +816,27 @@ def detect_channel(frames: Any, *, params: DetectParams, pixel_size_um: float,
             parts.append(part)
             if progress is not None:
                 progress(c1, n_frames)
-    return _to_table(parts, pixel_size_um)
+    return drop_edge_objects(_to_table(parts, pixel_size_um), shape=frames.shape[1:],
+                             margin_um=edge_margin_um(params), pixel_size_um=pixel_size_um)
+
+
+def edge_margin_um(params: DetectParams) -> float:
+    """Half the object length unless set: objects cut by the border have biased centres."""
+    return 0.5 * params.object_length_um if params.edge_margin_um is None \
+        else params.edge_margin_um
+
+
+def drop_edge_objects(det: pd.DataFrame, *, shape: tuple[int, int], margin_um: float,
+                      pixel_size_um: float) -> pd.DataFrame:
+    """Remove detections whose centre lies within ``margin_um`` of the image border.
+
+    A cell entering or leaving the field is only partly visible; its centroid is pulled
+    inwards, which reads as a slow or reversed velocity at every track end.
+    """
+    if margin_um <= 0 or not len(det):
+        return det
+    m = margin_um / pixel_size_um
+    ny, nx = shape
+    x, y = det["x_px"].to_numpy(), det["y_px"].to_numpy()
+    keep = (x >= m) & (y >= m) & (x <= nx - 1 - m) & (y <= ny - 1 - m)
+    return det[keep].reset_index(drop=True)

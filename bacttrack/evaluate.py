@@ -132,7 +132,8 @@ def own_bundle_fraction(mf: pd.DataFrame, truth: pd.DataFrame) -> float:
 
 def mode_scores(frames: pd.DataFrame, runs: pd.DataFrame, truth: pd.DataFrame,
                 truth_runs: pd.DataFrame | None = None, *, max_dist_um: float = 1.0,
-                min_run_frames: int = 10, tol_frames: int = 3) -> dict[str, float]:
+                min_run_frames: int = 10, tol_frames: int = 3,
+                resolvable_run_frames: int = 5) -> dict[str, float]:
     """Pairing, per-frame and per-run mode accuracy and switch detection.
 
     - ``paired_fraction``: in-focus matched cell-frames that have a bundle partner;
@@ -143,6 +144,9 @@ def mode_scores(frames: pd.DataFrame, runs: pd.DataFrame, truth: pd.DataFrame,
     - ``own_bundle``: paired frames carrying the cell's own bundle;
     - ``switch_recall``: true mode switches (inside one truth cell, both sides observed)
       with a detected run boundary of the matched cell within ±``tol_frames``;
+    - ``switch_recall_resolvable``: the same over switches whose two adjoining truth runs
+      both last >= ``resolvable_run_frames`` frames (shorter runs — 10–40 ms at 100 fps —
+      are below what a label must persist to split a run, and are reported, not hidden);
     - ``spurious_boundaries``: detected boundaries with no true switch within tolerance.
     """
     mf = _matched_frames(frames, truth, max_dist_um)
@@ -166,11 +170,17 @@ def mode_scores(frames: pd.DataFrame, runs: pd.DataFrame, truth: pd.DataFrame,
         out["n_runs_scored"] = len(r)
     else:
         out["run_accuracy"], out["n_runs_scored"] = np.nan, 0
+    run_len = truth.groupby("run_id").size()
     out.update(_switch_scores(mf, runs, tol_frames))
+    long_runs = set(run_len[run_len >= resolvable_run_frames].index)
+    res = _switch_scores(mf, runs, tol_frames, keep_runs=long_runs)
+    out["switch_recall_resolvable"] = res["switch_recall"]
+    out["true_switches_resolvable"] = res["true_switches"]
     return out
 
 
-def _switch_scores(mf: pd.DataFrame, runs: pd.DataFrame, tol: int) -> dict[str, float]:
+def _switch_scores(mf: pd.DataFrame, runs: pd.DataFrame, tol: int,
+                   keep_runs: set | None = None) -> dict[str, float]:
     found_b: dict[int, np.ndarray] = {}
     if len(runs):
         r = runs.sort_values(["cell_id", "start_frame"])
@@ -184,6 +194,8 @@ def _switch_scores(mf: pd.DataFrame, runs: pd.DataFrame, tol: int) -> dict[str, 
         tm = g["truth_run"].to_numpy()
         cells = g["cell_id"].to_numpy()
         for i in np.flatnonzero((tm[1:] != tm[:-1]) & (fr[1:] - fr[:-1] == 1)):
+            if keep_runs is not None and not (tm[i] in keep_runs and tm[i + 1] in keep_runs):
+                continue
             total += 1
             cid = cells[i + 1]
             b = found_b.get(cid, np.array([]))

@@ -94,10 +94,10 @@ def _window_half_width(window_frames: int) -> int:
     return max(1, (int(window_frames) - 1) // 2)
 
 
-def local_slope(
-    group: np.ndarray, frame: np.ndarray, values: np.ndarray, *, fps: float, half_width: int
-) -> np.ndarray:
-    """Least-squares slope of ``values`` against time in a centred window, per group.
+def window_fit(
+    group: np.ndarray, frame: np.ndarray, values: np.ndarray, *, fps: float, lo: int, hi: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares line of ``values`` against time over frames ``f+lo .. f+hi``.
 
     Parameters
     ----------
@@ -107,33 +107,81 @@ def local_slope(
         Positions (µm), one per row; NaN values are left out of the fits.
     fps : float
         Frame rate; times are ``frame / fps``.
-    half_width : int
-        Rows with ``|frame' - frame| <= half_width`` of the same group enter the fit.
+    lo, hi : int
+        Frame offsets (inclusive) of the window, e.g. ``-2, 2`` centred.
 
     Returns
     -------
-    numpy.ndarray
-        Slope in units of ``values`` per second; NaN where fewer than two points.
+    slope, rss, n : numpy.ndarray
+        Slope (units of ``values`` per second; NaN where fewer than two points), residual
+        sum of squares of the fit and number of points, per row.
     """
     values = np.asarray(values, dtype=float)
-    sums = np.zeros((5, len(values)))  # n, sum t, sum tt, sum d, sum td
-    for k in range(-half_width, half_width + 1):
+    sums = np.zeros((6, len(values)))  # n, sum t, sum tt, sum d, sum td, sum dd
+    for k in range(lo, hi + 1):
         j = shifted_rows(group, frame, k)
         ok = j >= 0
         d = np.where(ok, values[np.where(ok, j, 0)] - values, np.nan)
         ok &= np.isfinite(d)
+        d0 = np.where(ok, d, 0.0)
         t = k / fps
         sums[0] += ok
         sums[1] += ok * t
         sums[2] += ok * t * t
-        sums[3] += np.where(ok, d, 0.0)
-        sums[4] += np.where(ok, t * d, 0.0)
-    n, st, stt, sd, std = sums
+        sums[3] += d0
+        sums[4] += t * d0
+        sums[5] += d0 * d0
+    n, st, stt, sd, std, sdd = sums
     den = n * stt - st * st
     good = (n >= 2) & (den > 0) & np.isfinite(values)
     with np.errstate(invalid="ignore", divide="ignore"):
         slope = (n * std - st * sd) / den
-    return np.where(good, slope, np.nan)
+        sxy = std - st * sd / n
+        rss = (sdd - sd * sd / n) - slope * sxy
+    return np.where(good, slope, np.nan), np.where(good, np.maximum(rss, 0.0), np.nan), n
+
+
+def local_slope(
+    group: np.ndarray, frame: np.ndarray, values: np.ndarray, *, fps: float, half_width: int
+) -> np.ndarray:
+    """Least-squares slope of ``values`` against time in a centred window, per group.
+
+    Rows with ``|frame' - frame| <= half_width`` of the same group enter the fit; NaN
+    where fewer than two points (see :func:`window_fit`).
+    """
+    return window_fit(group, frame, values, fps=fps, lo=-half_width, hi=half_width)[0]
+
+
+def edge_preserving_velocity(
+    group: np.ndarray, frame: np.ndarray, x: np.ndarray, y: np.ndarray, *, fps: float,
+    half_width: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """2-D velocity from the best of a centred, a backward and a forward window.
+
+    All three windows span ``2 * half_width`` frames, so they have the same noise on a
+    straight run; at a reversal the centred window straddles the turn and returns a
+    velocity near zero, while one of the one-sided windows lies wholly on one side and
+    fits a line with a small residual. Picking, per frame, the window with the smallest
+    residual per degree of freedom keeps reversals sharp (a Kuwahara filter on the
+    derivative). One-sided windows need at least 3 points to compete.
+    """
+    h = half_width
+    best_vx = best_vy = best_cost = None
+    for lo, hi in ((-h, h), (-2 * h, 0), (0, 2 * h)):
+        vx, rx, n = window_fit(group, frame, x, fps=fps, lo=lo, hi=hi)
+        vy, ry, _ = window_fit(group, frame, y, fps=fps, lo=lo, hi=hi)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cost = (rx + ry) / np.maximum(n - 2, 0)
+        cost = np.where((n >= 3) & np.isfinite(vx) & np.isfinite(vy), cost, np.inf)
+        if best_cost is None:
+            best_vx, best_vy = vx.copy(), vy.copy()  # centred: the fallback (n >= 2)
+            best_cost = cost
+            continue
+        take = cost < best_cost
+        best_vx = np.where(take, vx, best_vx)
+        best_vy = np.where(take, vy, best_vy)
+        best_cost = np.where(take, cost, best_cost)
+    return best_vx, best_vy
 
 
 def add_velocity(
@@ -165,8 +213,12 @@ def add_velocity(
     group = pd.factorize(out["cell_id"])[0]
     frame = out["frame"].to_numpy(dtype=np.int64)
     h = _window_half_width(params.velocity_window_frames)
-    vx = local_slope(group, frame, out["x_um"].to_numpy(float), fps=fps, half_width=h)
-    vy = local_slope(group, frame, out["y_um"].to_numpy(float), fps=fps, half_width=h)
+    x, y = out["x_um"].to_numpy(float), out["y_um"].to_numpy(float)
+    if params.velocity_method == "edge-preserving":
+        vx, vy = edge_preserving_velocity(group, frame, x, y, fps=fps, half_width=h)
+    else:
+        vx = local_slope(group, frame, x, fps=fps, half_width=h)
+        vy = local_slope(group, frame, y, fps=fps, half_width=h)
     if "time_s" not in out.columns:
         out["time_s"] = frame / fps
     out["vx_um_s"] = vx - drift.vx_um_s

@@ -118,6 +118,9 @@ class DetectParams(_Params):
     low_threshold_sigma: float = 2.0
     min_area_px: int = 12
     max_area_px: int = 2000
+    # objects centred closer than this to the border are dropped (cut objects have
+    # biased centres); None: half of object_length_um
+    edge_margin_um: float | None = None
     chunk_frames: int = 64  # frames processed at once (bounds memory)
     tile_skip: bool = True  # skip tiles with no signal in a cheap first pass
 
@@ -142,7 +145,9 @@ class DetectParams(_Params):
     @classmethod
     def green(cls, **changes: Any) -> DetectParams:
         # the rotating helix (radius 0.35 µm, 3.5 µm long) blurs to a ~1.2 µm wide smear
-        return cls.from_dict({"object_length_um": 3.0, "object_width_um": 1.2, **changes})
+        # a bundle cut by the border still marks its cell's side: keep it closer to the edge
+        return cls.from_dict({"object_length_um": 3.0, "object_width_um": 1.2,
+                              "edge_margin_um": 0.6, **changes})
 
 
 @dataclass(frozen=True)
@@ -204,11 +209,16 @@ class ModeParams(_Params):
     section: ClassVar[str] = "modes"
     wrap_threshold_um: float = 1.1  # paper, Table S1
     velocity_window_frames: int = 5  # centred window for v_rel (localisation noise at 100 fps)
+    # "edge-preserving": best of centred/backward/forward windows (sharp at reversals);
+    # "centred": the plain centred least-squares window
+    velocity_method: str = "edge-preserving"
     passive_spread_factor: float = 2.0  # passive if |v_rel| < factor * calibration spread
 
     def validate(self) -> None:
         _check(self.wrap_threshold_um > 0, "wrap_threshold_um", "must be > 0")
         _check(self.velocity_window_frames >= 1, "velocity_window_frames", "must be >= 1")
+        _check(self.velocity_method in ("edge-preserving", "centred"), "velocity_method",
+               "must be 'edge-preserving' or 'centred'")
         _check(self.passive_spread_factor >= 0, "passive_spread_factor", "must be >= 0")
 
 

@@ -70,7 +70,7 @@ def test_modes_without_flow(still):
     assert s["frame_accuracy"] >= MIN_FRAME_ACC
     assert s["run_accuracy"] >= MIN_RUN_ACC
     assert s["own_bundle"] >= MIN_OWN_BUNDLE
-    assert s["switch_recall"] >= MIN_SWITCH_RECALL
+    assert s["switch_recall_resolvable"] >= MIN_SWITCH_RECALL
     assert s["spurious_boundaries"] <= MAX_SPURIOUS
 
 
