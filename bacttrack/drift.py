@@ -205,6 +205,9 @@ def write_drift_json(
             "flow_direction": list(drift.flow_direction()),
             "input_path": str(source),
             "input_sha256": sha256,
+            # the same names as summary.json, so scripts can read either file alike
+            "input": str(source),
+            "sha256": sha256,
             "parameters": params.to_dict(),
             "bacttrack_version": __version__,
         }

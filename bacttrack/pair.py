@@ -305,6 +305,68 @@ def _empty_paired() -> pd.DataFrame:
     )
 
 
+def ambiguous(rows: pd.DataFrame, gx: np.ndarray, gy: np.ndarray, dist: np.ndarray, *,
+              ratio: float) -> np.ndarray:
+    """Rows whose bundle lies nearly as close to another cell body as to their own.
+
+    Where bodies crowd, a bundle between two of them (or a merged blob of two bundles)
+    cannot be given to either with confidence; such frames stay unpaired (mode unknown)
+    rather than risk a neighbour's bundle. True where another body in the same frame is
+    within ``ratio * d_own`` of the bundle.
+    """
+    out = np.zeros(len(rows), dtype=bool)
+    ok = np.isfinite(gx)
+    if not ok.any():
+        return out
+    frame = rows["frame"].to_numpy()
+    bx, by = rows["x_um"].to_numpy(float), rows["y_um"].to_numpy(float)
+    order = np.argsort(frame, kind="stable")
+    bounds = np.flatnonzero(np.diff(frame[order])) + 1
+    for idx in np.split(order, bounds):
+        if len(idx) < 2:
+            continue
+        sel = idx[ok[idx]]
+        if not len(sel):
+            continue
+        tree = cKDTree(np.column_stack([bx[idx], by[idx]]))
+        d2, j2 = tree.query(np.column_stack([gx[sel], gy[sel]]), k=2)
+        # the nearest body other than the row's own
+        other = np.where(idx[j2[:, 0]] == sel, d2[:, 1], d2[:, 0])
+        out[sel] = other < ratio * dist[sel]
+    return out
+
+
+MERGE_WINDOW_FRAMES = 21
+
+
+def merged_bundle(rows: pd.DataFrame, green_tracks: pd.DataFrame, *,
+                  ratio: float) -> np.ndarray:
+    """Rows whose bundle detection is far brighter than its track's median.
+
+    Two bundles that touch are detected as one blob of about twice the integrated
+    intensity, centred between them: its centre belongs to neither cell, so such
+    frames stay unpaired instead of giving both cells a wrong pointing vector.
+    """
+    g = green_tracks[["track_id", "frame", "intensity"]].dropna()
+    if not len(g):
+        return np.zeros(len(rows), dtype=bool)
+    # a rolling median follows slow focus changes; merges are brief events
+    g = g.sort_values(["track_id", "frame"])
+    g = g.assign(ref=g.groupby("track_id")["intensity"].transform(
+        lambda s: s.rolling(MERGE_WINDOW_FRAMES, center=True, min_periods=1).median()))
+    key = pd.MultiIndex.from_frame(g[["track_id", "frame"]].astype(np.int64))
+    level = pd.Series((g["intensity"] / g["ref"]).to_numpy(), index=key)
+    level = level[~level.index.duplicated()]
+    gid = rows["green_track_id"]
+    has = gid.notna().to_numpy()
+    out = np.zeros(len(rows), dtype=bool)
+    if has.any():
+        q = pd.MultiIndex.from_arrays([gid[has].astype(np.int64).to_numpy(),
+                                       rows["frame"][has].astype(np.int64).to_numpy()])
+        out[has] = level.reindex(q).to_numpy() > ratio
+    return out
+
+
 def pair_tracks(
     red_tracks: pd.DataFrame, green_tracks: pd.DataFrame, *, params: PairParams
 ) -> pd.DataFrame:
@@ -335,6 +397,10 @@ def pair_tracks(
     rows = _attach_partner(red, partners).reset_index(drop=True)
     gx, gy, dist = _green_positions(rows, green, radius)
     paired = _resolve_duplicates(rows, np.isfinite(gx), dist)
+    if params.ambiguity_ratio > 0:
+        paired &= ~ambiguous(rows, gx, gy, dist, ratio=params.ambiguity_ratio)
+    if params.merged_intensity_ratio > 0 and "intensity" in green_tracks.columns:
+        paired &= ~merged_bundle(rows, green_tracks, ratio=params.merged_intensity_ratio)
     gid = pd.array(rows["green_track_id"].to_numpy(), dtype="Int64")
     gid[~paired] = pd.NA
     out = pd.DataFrame(

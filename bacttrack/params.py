@@ -177,6 +177,12 @@ class PairParams(_Params):
     search_radius_um: float = 3.0
     min_cooccurrence_frames: int = 3  # frames a red/green track pair must share
     min_cooccurrence_fraction: float = 0.3  # of the shorter track's frames
+    # leave a frame unpaired when another body is within this factor of the bundle's
+    # distance to its own body (crowded cells); 0 disables
+    ambiguity_ratio: float = 0.0
+    # leave a frame unpaired when its bundle is this much brighter than the bundle track's
+    # median: two touching bundles detected as one blob; 0 disables
+    merged_intensity_ratio: float = 1.6
     # per-frame cost = distance + axis_weight * the bundle's distance from the body's long
     # axis (orientation_deg of the red detections; a bundle lies on that axis); 0 disables
     axis_weight: float = 1.0
@@ -187,6 +193,9 @@ class PairParams(_Params):
         _check(0 <= self.min_cooccurrence_fraction <= 1, "min_cooccurrence_fraction",
                "must be within [0, 1]")
         _check(self.axis_weight >= 0, "axis_weight", "must be >= 0")
+        _check(self.ambiguity_ratio >= 0, "ambiguity_ratio", "must be >= 0 (0 disables)")
+        _check(self.merged_intensity_ratio >= 0, "merged_intensity_ratio",
+               "must be >= 0 (0 disables)")
 
 
 @dataclass(frozen=True)
