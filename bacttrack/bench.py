@@ -114,7 +114,9 @@ def run_scene(scene: Scene, workdir: Path, *, accuracy: bool = True,
         truth = pd.read_csv(f"{prefix}_truth_frames.csv")
         truth_runs = pd.read_csv(f"{prefix}_truth_runs.csv")
         red = detection_scores(result.tracks_red, truth, xy=("x_um", "y_um"))
-        green = detection_scores(result.tracks_green, truth, xy=("flag_x_um", "flag_y_um"))
+        field = (scene.height * recording.pixel_size_um, scene.width * recording.pixel_size_um)
+        green = detection_scores(result.tracks_green, truth, xy=("flag_x_um", "flag_y_um"),
+                                 field_um=field)
         modes = mode_scores(result.frames, result.runs, truth, truth_runs)
         out["accuracy"] = {
             "body_rmse_um": red["rmse_isolated_um"], "body_p95_um": red["p95_error_um"],

@@ -222,16 +222,19 @@ def _open(stack: str | None, red: str | None, green: str | None, params: Pipelin
               help="drift.json from `bacttrack drift`, or the calibration stack itself.")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output folder (replaced atomically if it exists).")
-@click.option("--no-plots", is_flag=True, help="Skip the PNG/SVG figures.")
+@click.option("--no-plots", is_flag=True, help="Skip the figures.")
+@click.option("--svg", is_flag=True, help="Also write every figure as SVG (PNG always).")
 @quiet_option
 @with_params
-def run(stack, red, green, params, drift_source, out_dir, no_plots, quiet):
+def run(stack, red, green, params, drift_source, out_dir, no_plots, svg, quiet):
     """The whole analysis of one recording: frames.csv, runs.csv, tracks, stats, plots."""
     from .pipeline import run_recording
 
     report = _progress(quiet)
     summary = run_recording(stack, out_dir, red=red, green=green, params=params,
-                            drift_source=drift_source, plots=not no_plots, progress=report)
+                            drift_source=drift_source, plots=not no_plots,
+                            plot_formats=("png", "svg") if svg else ("png",),
+                            progress=report)
     c = summary["counts"]
     modes = ", ".join(f"{m} {n}" for m, n in c["runs_per_mode"].items() if n)
     report(f"done in {summary['wall_time_s']['total']:.2f} s: {c['cells']} cells, "
@@ -378,9 +381,10 @@ def stats(dirs, out_dir, config, overrides, no_plots, quiet):
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--pixel-size", "pixel_size_um", type=float, default=0.1083, show_default=True)
 @click.option("--fps", type=float, default=100.0, show_default=True)
+@click.option("--compress", is_flag=True, help="zlib-compressed TIFF pages (smaller file).")
 @quiet_option
 def synth(prefix, n_cells, n_frames, size, drift_um_s, passive, alignment, layout, seed,
-          pixel_size_um, fps, quiet):
+          pixel_size_um, fps, compress, quiet):
     """A synthetic recording with ground truth (multi-mode swimmers, bundles, noise)."""
     from .synth import draw_recording, write_recording
 
@@ -395,7 +399,7 @@ def synth(prefix, n_cells, n_frames, size, drift_um_s, passive, alignment, layou
                          alignment=alignment, seed=seed, render=False,
                          single_channel=layout == "single")
     write_recording(rec, prefix, layout="side-by-side" if layout == "side-by-side"
-                    else "channels")
+                    else "channels", compress=compress)
     report(f"wrote {prefix}.tif and its truth tables")
 
 

@@ -65,10 +65,21 @@ def match_positions(
 
 def detection_scores(found: pd.DataFrame, truth: pd.DataFrame, *, xy: tuple[str, str],
                      max_dist_um: float = 1.0, false_dist_um: float = 1.5,
-                     id_col: str = "track_id") -> dict[str, float]:
-    """Recall on visible in-focus truth, false-detection rate, RMSE on isolated cells."""
+                     field_um: tuple[float, float] | None = None,
+                     inset_um: float = 1.0) -> dict[str, float]:
+    """Recall on visible in-focus truth, false-detection rate, RMSE on isolated cells.
+
+    ``visible`` in the truth refers to the cell body; for another object (``xy`` the
+    bundle columns) pass ``field_um = (height, width)`` so that objects whose own centre
+    lies outside the field (less ``inset_um``) are not counted as missed.
+    """
     found = found.reset_index(drop=True).assign(_row=lambda d: np.arange(len(d)))
     vis = truth[truth["visible"].astype(bool)]
+    if field_um is not None:
+        h, w = field_um
+        x, y = vis[xy[0]], vis[xy[1]]
+        vis = vis[(x >= inset_um) & (y >= inset_um) & (x <= w - inset_um)
+                  & (y <= h - inset_um)]
     good = vis[vis["in_focus"].astype(bool)]
     m = match_positions(found, good, max_dist_um=max_dist_um, found_id="_row",
                         truth_xy=xy)

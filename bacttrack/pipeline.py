@@ -274,14 +274,15 @@ def _order(df: pd.DataFrame, first: list[str], fps: float | None) -> pd.DataFram
 
 def provenance(recording: Any, params: PipelineParams) -> dict[str, Any]:
     """Inputs, their hashes, versions and every parameter used."""
+    inputs = [{"path": str(Path(p).resolve()), "sha256": sha256_file(p)}
+              for p in recording.paths]  # each file read once
     return {
         "bacttrack_version": __version__,
         "python": platform.python_version(),
         "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-        "inputs": [{"path": str(Path(p).resolve()), "sha256": sha256_file(p)}
-                   for p in recording.paths],
-        "input": str(Path(recording.paths[0]).resolve()),
-        "sha256": sha256_file(recording.paths[0]),
+        "inputs": inputs,
+        "input": inputs[0]["path"],
+        "sha256": inputs[0]["sha256"],
         "pixel_size_um": recording.pixel_size_um,
         "pixel_size_source": recording.pixel_size_source,
         "fps": recording.fps,
@@ -324,7 +325,7 @@ def drift_summary(result: Analysis) -> dict[str, Any]:
 
 
 def write_outputs(result: Analysis, out_dir: Path, *, summary: dict[str, Any],
-                  plots: bool = True) -> None:
+                  plots: bool = True, plot_formats: tuple[str, ...] = ("png",)) -> None:
     """Write frames/runs/tracks/stats/plots/summary into ``out_dir`` (which exists)."""
     write_csv(result.frames, out_dir / "frames.csv")
     write_csv(result.runs, out_dir / "runs.csv")
@@ -340,7 +341,7 @@ def write_outputs(result: Analysis, out_dir: Path, *, summary: dict[str, Any],
 
             t0 = time.perf_counter()
             make_plots(result.frames, result.runs, result.tables, out_dir / "plots",
-                       flow_dir=result.drift.flow_direction())
+                       flow_dir=result.drift.flow_direction(), formats=plot_formats)
             summary["wall_time_s"]["plots"] = time.perf_counter() - t0
     write_json(summary, out_dir / "summary.json")
 
@@ -355,6 +356,7 @@ def run_recording(
     drift_source: str | os.PathLike | None = None,
     drift: Any = None,
     plots: bool = True,
+    plot_formats: tuple[str, ...] = ("png",),
     progress: Progress = _silent,
 ) -> dict[str, Any]:
     """The whole analysis of one recording into ``out_dir`` (``bacttrack run``).
@@ -375,8 +377,10 @@ def run_recording(
         progress(note)
     if drift is None and drift_source is not None:
         drift, desc = timer("drift", load_drift, drift_source, params, progress=progress)
+    elif drift is None:
+        desc = None
     else:
-        desc = None if drift is None else "given"
+        desc = str(drift_source) if drift_source is not None else "given"
     result = analyse(recording, params=params, drift=drift, drift_source=desc,
                      progress=progress)
     summary = {
@@ -388,7 +392,7 @@ def run_recording(
     }
     progress(f"writing outputs to {out_dir}")
     with atomic_dir(out_dir) as tmp:
-        write_outputs(result, tmp, summary=summary, plots=plots)
+        write_outputs(result, tmp, summary=summary, plots=plots, plot_formats=plot_formats)
         summary["wall_time_s"]["total"] = time.perf_counter() - t_start
         write_json(summary, tmp / "summary.json")
     return summary

@@ -1105,9 +1105,12 @@ def _pages(rec: SynthRecording, chunk_frames: int, kw: dict[str, Any]) -> Iterat
 def write_recording(
     rec_or_params: SynthRecording | Mapping[str, Any], prefix: str | Path, *,
     chunk_frames: int = 64, layout: str = "channels",
-    split_shift_px: tuple[float, float] = (0.4, -0.6),
+    split_shift_px: tuple[float, float] = (0.4, -0.6), compress: bool = False,
 ) -> dict[str, Path]:
     """Write a recording as TIFF plus truth tables, streaming frames in blocks.
+
+    ``compress=True`` writes zlib-compressed pages with a horizontal predictor (smaller
+    files, e.g. for bundled sample data; read page-wise instead of memory-mapped).
 
     Files: ``PREFIX.tif`` (ImageJ hyperstack, TCYX uint16, or TYX for single-channel and
     side-by-side layouts; resolution 1/pixel_size_um per 'micron', finterval 1/fps),
@@ -1146,7 +1149,7 @@ def write_recording(
         kw_render = {"layout": layout, "split_shift_px": tuple(split_shift_px)}
     elif layout != "channels":
         raise ValueError("layout must be 'channels' or 'side-by-side'")
-    _write_tif(rec, paths["tif"], chunk_frames, kw_render)
+    _write_tif(rec, paths["tif"], chunk_frames, kw_render, compress=compress)
     write_csv(rec.frames, paths["frames"])
     write_csv(rec.runs, paths["runs"])
     meta = {"params": rec.params, "layout": layout, "pixel_size_um": rec.pixel_size_um,
@@ -1166,7 +1169,8 @@ def _channels(rec: SynthRecording, side: bool) -> list[str]:
     return ["red|green (left|right)"] if side else ["red", "green"]
 
 
-def _write_tif(rec: SynthRecording, path: Path, chunk_frames: int, kw: dict[str, Any]) -> None:
+def _write_tif(rec: SynthRecording, path: Path, chunk_frames: int, kw: dict[str, Any], *,
+               compress: bool = False) -> None:
     import tifffile
 
     p = rec.params
@@ -1186,8 +1190,11 @@ def _write_tif(rec: SynthRecording, path: Path, chunk_frames: int, kw: dict[str,
     with atomic_path(path) as tmp, warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*truncating ImageJ file.*")
         with tifffile.TiffWriter(tmp, imagej=True) as tw:
+            extra = ({"compression": "zlib", "compressionargs": {"level": 9},
+                      "predictor": True} if compress
+                     else {"contiguous": True})
             tw.write(_pages(rec, chunk_frames, kw), shape=shape, dtype=np.uint16,
-                     resolution=(res, res), metadata=meta, contiguous=True)
+                     resolution=(res, res), metadata=meta, **extra)
 
 
 def _draw_kwargs(params: Mapping[str, Any]) -> dict[str, Any]:
