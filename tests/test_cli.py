@@ -163,3 +163,21 @@ def test_inputs_are_not_modified(runner, scene, tmp_path):
     runner.invoke(main, ["run", str(scene / "swim.tif"), "--out", str(tmp_path / "o"),
                          "--no-plots", "-q"])
     assert {p: p.stat().st_mtime_ns for p in Path(scene).iterdir()} == before
+
+
+def test_bench_tiny_scene_reports_figures(runner, tmp_path):
+    out = tmp_path / "bench.json"
+    res = runner.invoke(main, ["bench", "--scenes", "tiny", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    data = json.loads(out.read_text())
+    scene = data["scenes"][0]
+    for key in ("fps", "bare_pass_s", "ratio_to_bare", "peak_rss_mb", "stages_s", "import_s"):
+        assert key in scene
+    assert scene["bare_pass_s"] > 0 and scene["pipeline_s"] > scene["bare_pass_s"]
+    assert 0.5 < scene["accuracy"]["body_recall"] <= 1.0
+    assert "fps" in res.output and "tiny" in res.output
+
+
+def test_bench_unknown_scene_exit_2(runner):
+    res = runner.invoke(main, ["bench", "--scenes", "huge"])
+    assert res.exit_code == 2 and "huge" in res.output

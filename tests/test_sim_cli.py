@@ -109,3 +109,23 @@ def test_to_frames_straight_swimmer():
     np.testing.assert_allclose(frames.psi_deg, 0, atol=1e-9)
     assert frames.theta_deg.isna().sum() == 5  # last ΔT = 0.05 s undefined
     assert runs.n_frames[0] == 51
+
+
+def test_flexible_sweep_writes_table_and_map(tmp_path):
+    from click.testing import CliRunner
+
+    from bacttrack.sim.command import simulate
+
+    out = tmp_path / "sweep.csv"
+    res = CliRunner().invoke(simulate, ["--flexible", "--sweep", "torque=-2,shear=0",
+                                        "--duration", "0.0005", "--workers", "1",
+                                        "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    import pandas as pd
+
+    table = pd.read_csv(out)
+    assert list(table["torque_nnm"]) == [-2.0] and table["mode"].iloc[0] in {"pull", "wrapped"}
+    assert out.with_suffix(".png").stat().st_size > 0
+    bad = CliRunner().invoke(simulate, ["--flexible", "--sweep", "spin=3", "--out",
+                                        str(tmp_path / "x.csv")])
+    assert bad.exit_code == 2 and "spin" in bad.output

@@ -122,6 +122,23 @@ def run_rigid(
     return table, info
 
 
+def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
+               out: Path) -> None:
+    """``--flexible --sweep``: a grid of flexible runs, final modes table and map."""
+    from .steppers import parse_grid, sweep
+
+    try:
+        grid = parse_grid(spec)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--sweep") from None
+    if workers < 1:
+        raise click.BadParameter("must be >= 1", param_hint="--workers")
+    table = sweep(grid, workers=workers, out_csv=out, out_png=out.with_suffix(".png"),
+                  duration_s=duration, mu=viscosity)
+    click.echo(f"wrote {out} ({len(table)} grid points) and {out.with_suffix('.png')}",
+               err=True)
+
+
 @click.command("simulate")
 @click.option("--mode", type=click.Choice(["push", "pull", "wrapped"]), default="push",
               show_default=True, help="Swimming configuration.")
@@ -144,12 +161,17 @@ def run_rigid(
 @click.option("--dt", type=float, default=None,
               help="Fixed RK4 step (s); default adaptive Dormand–Prince.")
 @click.option("--flexible", is_flag=True, help="Kirchhoff-rod flagellum (part 2).")
+@click.option("--sweep", "sweep_spec", default=None, metavar="GRID",
+              help="With --flexible: a grid such as 'torque=-2,-3,-4;shear=0,20,50;phase=0' "
+              "run in parallel; writes the table of final modes to --out and a map PNG.")
+@click.option("--workers", type=int, default=2, show_default=True,
+              help="Processes for --sweep.")
 @click.option("--as-frames", "as_frames", type=click.Path(file_okay=False), default=None,
               help="Also write DIR/frames.csv and DIR/runs.csv (projected, for `bacttrack stats`).")
 @click.option("--out", "out", type=click.Path(dir_okay=False), required=True,
               help="Output CSV (a FILE.json sidecar records every parameter).")
 def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, fps, dt,
-             flexible, as_frames, out) -> None:
+             flexible, sweep_spec, workers, as_frames, out) -> None:
     """Simulate a P. putida model swimmer (regularized Stokeslets) in shear flow."""
     from bacttrack._io import write_csv, write_json  # local: keeps the module import light
 
@@ -158,16 +180,26 @@ def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, f
     if dt is not None and not (np.isfinite(dt) and dt > 0):
         raise click.BadParameter("must be positive", param_hint="--dt")
     phase_list = [phase] if phases is None else list(phase + 360.0 * np.arange(phases) / phases)
+    if sweep_spec is not None:
+        if not flexible:
+            raise click.UsageError("--sweep needs --flexible")
+        _run_sweep(sweep_spec, workers=workers, duration=duration, viscosity=viscosity,
+                   out=Path(out))
+        return
     if flexible:
         try:
             mod = importlib.import_module("bacttrack.sim.flexible")
             sim_flex = mod.simulate_flexible
+            unstable = importlib.import_module("bacttrack.sim.steppers").SimulationUnstable
         except (ImportError, AttributeError) as exc:
             raise click.UsageError("--flexible is not available yet") from exc
         tables = []
         for ph in phase_list:
-            tb = sim_flex(torque_nnm=tau, shear_per_s=shear, phase_deg=float(ph),
-                          duration_s=duration, mu=viscosity, output_interval_s=1.0 / fps)
+            try:
+                tb = sim_flex(torque_nnm=tau, shear_per_s=shear, phase_deg=float(ph),
+                              duration_s=duration, mu=viscosity, output_interval_s=1.0 / fps)
+            except unstable as exc:
+                raise click.ClickException(f"simulation failed: {exc}") from exc
             if phases is not None:
                 tb["phase_deg"] = float(ph)
             tables.append(tb)

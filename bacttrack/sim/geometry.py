@@ -22,7 +22,8 @@ sense and its contour length (which fixes the pitch, ≈1.8 µm).  Because the c
 the other way along the motor axis, CW rotation (τ < 0) drives the cell towards its
 flagellated pole, like a puller, but with the compact shape of the wrapped mode.
 
-The initial phase φ turns the filament counter-clockwise about ``E`` (supplementary figure "numerical model", panel B).
+The initial phase φ turns the filament counter-clockwise about ``E`` (supplementary
+figure "numerical model", panel B).
 """
 
 from __future__ import annotations

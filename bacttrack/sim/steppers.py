@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, fields
@@ -364,7 +365,9 @@ def parse_grid(text: str) -> dict[str, list[float]]:
     """Parse ``"torque=-2,-3,-4;shear=0,20;phase=0,90"`` (``;`` or whitespace between keys,
     ``a:b:n`` for ``n`` evenly spaced values)."""
     grid: dict[str, list[float]] = {}
-    for part in text.replace(";", " ").split():
+    # keys may also be separated by commas: "torque=-2,-4,shear=0,50"
+    text = re.sub(r"[,;\s]+(?=[a-z_]+=)", " ", text.strip())
+    for part in text.split():
         key, _, vals = part.partition("=")
         if key not in _GRID_KEYS or not vals:
             raise ValueError(f"bad sweep item {part!r}; keys: torque, shear, phase")
