@@ -1159,6 +1159,9 @@ def write_recording(
         meta["split_shift_meaning"] = ("(dy, dx) px: a point at (row, col) of the red (left) "
                                        "half appears at (row+dy, col+dx) of the green half")
         meta["red_half"] = "left"
+        # what `bacttrack run --layout side-by-side --split-shift DY,DX` expects: the
+        # shift that moves the green half onto the red one
+        meta["split_shift_option_px"] = [-float(split_shift_px[0]), -float(split_shift_px[1])]
     write_json(meta, paths["json"])
     return paths
 

@@ -112,3 +112,24 @@ def test_real_recording_is_one_wrapped_run():
     assert wrapped >= 0.90
     runs = result.runs[result.runs.cell_id == long_cells.index[0]]
     assert len(runs) == 1 and runs.iloc[0]["mode"] == "wrapped"
+
+
+def test_side_by_side_with_given_shift(tmp_path):
+    import json
+
+    from bacttrack.evaluate import detection_scores
+
+    rec = draw_recording(shape=(200, 200), n_frames=80, n_cells=6, seed=5)
+    write_recording(rec, tmp_path / "sbs", layout="side-by-side", split_shift_px=(0.4, -0.6))
+    meta = json.loads((tmp_path / "sbs_truth.json").read_text())
+    params = PipelineParams().merged({"stack": {"layout": "side-by-side",
+                                                "split_shift_px": meta["split_shift_option_px"]}})
+    result = analyse(open_input(tmp_path / "sbs.tif", params=params.stack), params=params,
+                     with_stats=False)
+    field = (200 * rec.pixel_size_um, 200 * rec.pixel_size_um)
+    green = detection_scores(result.tracks_green, rec.frames, xy=("flag_x_um", "flag_y_um"),
+                             field_um=field)
+    s = mode_scores(result.frames, result.runs, rec.frames, rec.runs)
+    print("side-by-side:", green["rmse_isolated_um"], s["frame_accuracy"])
+    assert green["rmse_isolated_um"] <= 0.12
+    assert s["frame_accuracy"] >= 0.9
