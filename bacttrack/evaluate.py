@@ -117,7 +117,8 @@ def identity_switches(tracks: pd.DataFrame, truth: pd.DataFrame, *,
 def _matched_frames(frames: pd.DataFrame, truth: pd.DataFrame, max_dist_um: float):
     m = match_positions(frames, truth[truth["visible"].astype(bool)], max_dist_um=max_dist_um)
     m = m.rename(columns={"found": "cell_id", "truth": "truth_cell"})
-    out = m.merge(frames, on=["frame", "cell_id"], how="left")
+    out = m.merge(frames.drop(columns=["in_focus"], errors="ignore"), on=["frame", "cell_id"],
+                  how="left")
     t = truth.rename(columns={"cell_id": "truth_cell", "mode": "truth_mode",
                               "run_id": "truth_run", "x_um": "tx_um", "y_um": "ty_um",
                               "flag_x_um": "tflag_x_um", "flag_y_um": "tflag_y_um"})

@@ -1,0 +1,83 @@
+"""The scoring code itself: perfect answers score 1, known mistakes are counted."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from bacttrack.evaluate import detection_scores, identity_switches, match_positions, mode_scores
+
+
+def _truth(n_frames: int = 40) -> pd.DataFrame:
+    rows = []
+    for cell, (x0, y0) in enumerate([(5.0, 5.0), (20.0, 5.0)]):
+        for f in range(n_frames):
+            mode = "push" if f < 20 else "pull"
+            run = 2 * cell + (f >= 20)
+            rows.append({"cell_id": cell, "frame": f, "x_um": x0 + 0.2 * f, "y_um": y0,
+                         "flag_x_um": x0 + 0.2 * f - 2.5, "flag_y_um": y0, "mode": mode,
+                         "run_id": run, "visible": True, "in_focus": True, "isolated": True})
+    return pd.DataFrame(rows)
+
+
+def _runs_from(frames: pd.DataFrame) -> pd.DataFrame:
+    g = frames.groupby("run_id")
+    return pd.DataFrame({"run_id": g.size().index, "cell_id": g["cell_id"].first().to_numpy(),
+                         "mode": g["mode"].first().to_numpy(),
+                         "start_frame": g["frame"].min().to_numpy(),
+                         "end_frame": g["frame"].max().to_numpy(),
+                         "n_frames": g.size().to_numpy()})
+
+
+def test_match_positions_one_to_one_with_offsets():
+    t = _truth()
+    f = t.assign(x_um=t.x_um + 0.03, cell_id=t.cell_id + 10)
+    m = match_positions(f, t, max_dist_um=0.5)
+    assert len(m) == len(t)
+    assert np.allclose(m.dist_um, 0.03)
+    assert set(zip(m.found, m.truth, strict=True)) == {(10, 0), (11, 1)}
+    far = t.assign(x_um=t.x_um + 2.0)
+    assert len(match_positions(far, t, max_dist_um=1.0)) == 0
+
+
+def test_detection_scores_count_misses_and_false():
+    t = _truth()
+    found = t[t.frame % 4 != 0].assign(track_id=t.cell_id)  # 25 % of frames missed
+    extra = pd.DataFrame({"frame": [1, 2], "x_um": [40.0, 41.0], "y_um": [40.0, 40.0],
+                          "track_id": [9, 9]})
+    s = detection_scores(pd.concat([found, extra]), t, xy=("x_um", "y_um"))
+    assert s["recall"] == pytest.approx(0.75)
+    assert s["false_rate"] == pytest.approx(2 / (len(found) + 2))
+    assert s["rmse_isolated_um"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_identity_switch_counted_once_per_swap():
+    t = _truth()
+    tracks = t.assign(track_id=t.cell_id)
+    assert identity_switches(tracks, t)["switches"] == 0
+    swapped = tracks.copy()
+    late = swapped.frame >= 30
+    swapped.loc[late & (swapped.cell_id == 0), "track_id"] = 5  # cell 0 changes track id
+    assert identity_switches(swapped, t)["switches"] == 1
+
+
+def test_mode_scores_perfect_and_wrong():
+    t = _truth()
+    frames = t.copy()
+    runs = _runs_from(frames)
+    s = mode_scores(frames, runs, t)
+    assert s["frame_accuracy"] == 1.0 and s["run_accuracy"] == 1.0
+    assert s["own_bundle"] == 1.0 and s["paired_fraction"] == 1.0
+    assert s["switch_recall"] == 1.0 and s["spurious_boundaries"] == 0.0
+    # swap the bundles of the two cells: own_bundle drops to 0; flip every label
+    wrong = frames.copy()
+    other = frames.assign(cell_id=1 - frames.cell_id)[["cell_id", "frame", "flag_x_um"]]
+    wrong = wrong.drop(columns="flag_x_um").merge(other, on=["cell_id", "frame"])
+    wrong["mode"] = np.where(frames["mode"] == "push", "pull", "push")
+    s = mode_scores(wrong, _runs_from(wrong.assign(run_id=frames.run_id)), t)
+    assert s["own_bundle"] == 0.0 and s["frame_accuracy"] == 0.0
+    # no run boundary at all: the switches are missed
+    one_run = frames.assign(run_id=frames.cell_id)
+    s = mode_scores(one_run, _runs_from(one_run), t)
+    assert s["switch_recall"] == 0.0
