@@ -19,6 +19,13 @@ Pipeline per block of frames (``DetectParams.background_block_frames``):
 7. per region, vectorised over all regions with ``np.bincount``: intensity-weighted
    centre, integrated intensity, area, second-moment ellipse, SNR.
 
+Steps 4-6 run on the residual block-summed ``BIN`` x ``BIN`` (2: a quarter of the pixels,
+filter sigma / 2); step 7 maps each region's pixels back to their full-resolution
+children (filtered value bilinearly interpolated) and measures the full-resolution
+residual. Local maxima for splitting touching objects are tested only at the pixels
+above the seed threshold (gathers of their neighbours, no maximum filter), and all the
+regions of a mosaic that need splitting are flooded by one watershed call.
+
 With ``tile_skip`` a cheap first pass on the residual block-summed 4 x 4 and box-summed
 to the object width (a matched filter at 1/16 of the pixels) finds where there is
 signal; only those places (plus a margin of the filter radius) are filtered and
@@ -79,6 +86,10 @@ SPLIT_DEPTH = 0.75
 NOISE_FRAMES = 3
 # Largest mosaic (pixels) filtered at once; bounds memory of the full pass.
 MAX_CANVAS_PX = 4_000_000
+# The matched filter, thresholds and labels work on the residual block-summed BIN x BIN
+# (filter sigma / BIN: 1/BIN**2 of the pixels); centres and shapes are measured on the
+# full-resolution residual. 1: everything at full resolution. Must divide COARSE_FACTOR.
+BIN = 2
 
 
 # --------------------------------------------------------------------------- background
@@ -140,12 +151,12 @@ def temporal_percentile(sample: np.ndarray, percentile: float, *, rows: int = 64
     net = _selection_network(n, (lo, hi))
     out = np.empty(sample.shape[1:], np.float32)
     for r0 in range(0, sample.shape[1], rows):
-        blk = sample[:, r0:r0 + rows].copy()
-        tmp = np.empty_like(blk[0])
-        for a, b in net:
-            np.minimum(blk[a], blk[b], out=tmp)
+        blk = list(sample[:, r0:r0 + rows].copy())
+        spare = np.empty_like(blk[0])
+        for a, b in net:  # compare-exchange; the minimum's buffer is swapped in, not copied
+            np.minimum(blk[a], blk[b], out=spare)
             np.maximum(blk[a], blk[b], out=blk[b])
-            blk[a] = tmp
+            blk[a], spare = spare, blk[a]
         low = blk[lo].astype(np.float32)
         out[r0:r0 + rows] = low + frac * (blk[hi].astype(np.float32) - low)
     return out
@@ -278,7 +289,7 @@ class BlockModel:
     noise_sigma : float
         Robust sigma of the raw residual (counts).
     filtered_sigma : float
-        Robust sigma of the matched-filtered residual.
+        Robust sigma of the matched-filtered residual (block-summed ``BIN`` x ``BIN``).
     coarse_sigma : float
         Robust sigma of the coarse (tile-skip) map.
     coarse_background : ndarray, shape (Y // 4, X // 4), float32
@@ -300,12 +311,13 @@ def _bin(images: np.ndarray, f: int) -> np.ndarray:
     """Block-sum (n, Y, X) by f x f into float32 (n, Y // f, X // f), strided adds."""
     yc, xc = images.shape[-2] // f, images.shape[-1] // f
     a = images[..., :yc * f, :xc * f]
-    rows = np.add(a[..., 0::f, :], a[..., 1::f, :], dtype=np.float32) if f > 1 else \
-        a.astype(np.float32)
+    if f == 1:
+        return a.astype(np.float32)
+    rows = np.add(a[..., 0::f, :], a[..., 1::f, :], dtype=np.float32)
     for i in range(2, f):
         rows += a[..., i::f, :]
-    out = rows[..., 0::f].copy()
-    for i in range(1, f):
+    out = np.add(rows[..., 0::f], rows[..., 1::f])
+    for i in range(2, f):
         out += rows[..., i::f]
     return out
 
@@ -355,8 +367,8 @@ def block_model(frames: Any, *, params: DetectParams, pixel_size_um: float, star
         bg[hy, hx] = _neighbour_median(bg, hy, hx)
         resid = pick.astype(np.float32) - bg
         resid[:, hy, hx] = _neighbour_median(resid, hy, hx)
-    s = matched_sigma_px(params, pixel_size_um)
-    filt = np.stack([matched_filter(r, s) for r in resid])
+    s = matched_sigma_px(params, pixel_size_um) / BIN
+    filt = np.stack([matched_filter(r, s) for r in _bin(resid, BIN)])
     r = int(np.ceil(TRUNCATE * s))
     inner = filt[:, r:-r or None, r:-r or None] if min(filt.shape[1:]) > 4 * r else filt
     coarse = _box(_bin(resid, COARSE_FACTOR), _coarse_box(params, pixel_size_um))
@@ -371,49 +383,56 @@ def block_model(frames: Any, *, params: DetectParams, pixel_size_um: float, star
 # --------------------------------------------------------------------------- crops
 
 
-def _fix_hot_pixels(raw: np.ndarray, model: BlockModel) -> np.ndarray:
-    """Replace hot pixels of a raw chunk (n, Y, X) by background + neighbours' residual."""
-    if model.hot_y.size == 0:
-        return raw
-    out = raw if raw.flags.owndata and raw.flags.writeable else raw.copy()
+def _hot_pixel_deltas(raw: np.ndarray, model: BlockModel) -> np.ndarray:
+    """Corrections (n, n_hot), float32, of the hot pixels of a raw chunk (n, Y, X).
+
+    A hot pixel's value is replaced by the background plus the median residual of its
+    eight neighbours (rounded and clipped to the raw dtype); the correction is that value
+    minus the raw one. ``raw`` itself is left untouched: the corrections are added to the
+    binned chunk and to the full-resolution pixels read for the centres.
+    """
     hy, hx = model.hot_y, model.hot_x
-    resid = out.astype(np.float32) - model.background if out.size < 2**22 else None
-    if resid is None:  # large chunk: residual of the neighbourhoods only
-        yy = np.clip(hy[:, None] + _NEIGHBOURS[:, 0], 0, raw.shape[-2] - 1)
-        xx = np.clip(hx[:, None] + _NEIGHBOURS[:, 1], 0, raw.shape[-1] - 1)
-        nb = out[:, yy, xx].astype(np.float32) - model.background[yy, xx]
-        fix = np.median(nb, axis=-1)
-    else:
-        fix = _neighbour_median(resid, hy, hx)
-    val = np.rint(fix + model.background[hy, hx])
-    info = np.iinfo(out.dtype) if out.dtype.kind in "ui" else None
+    if hy.size == 0:
+        return np.zeros((raw.shape[0], 0), np.float32)
+    yy = np.clip(hy[:, None] + _NEIGHBOURS[:, 0], 0, raw.shape[-2] - 1)
+    xx = np.clip(hx[:, None] + _NEIGHBOURS[:, 1], 0, raw.shape[-1] - 1)
+    nb = raw[:, yy, xx].astype(np.float32) - model.background[yy, xx]
+    val = np.rint(np.median(nb, axis=-1) + model.background[hy, hx])
+    info = np.iinfo(raw.dtype) if raw.dtype.kind in "ui" else None
     if info is not None:
         val = np.clip(val, info.min, info.max)
-    out[:, hy, hx] = val.astype(out.dtype)
-    return out
+    return (val.astype(raw.dtype).astype(np.float32)
+            - raw[:, hy, hx].astype(np.float32))
 
 
-def _active_crops(raw: np.ndarray, model: BlockModel, *, params: DetectParams,
-                  pixel_size_um: float, margin: int) -> np.ndarray:
+def _active_crops(braw: np.ndarray, model: BlockModel, *, params: DetectParams,
+                  pixel_size_um: float, margin: int, shape: tuple[int, int]) -> np.ndarray:
     """Crops of a chunk around the coarse pixels with signal (the tile-skip first pass).
 
     Parameters
     ----------
-    raw : ndarray, shape (n, Y, X)
+    braw : ndarray, shape (n, Y // BIN, X // BIN), float32
+        The raw chunk block-summed ``BIN`` x ``BIN``.
     model : BlockModel
     params : DetectParams
     pixel_size_um : float
     margin : int
-        Pixels added on every side of an active coarse region's box (its *core*).
+        Pixels added on every side of an active coarse region's box (its *core*); a
+        multiple of ``BIN``.
+    shape : (int, int)
+        (Y, X) of the full-resolution frames.
 
     Returns
     -------
     ndarray of int, shape (m, 9)
         ``t, y0, y1, x0, x1`` (the crop) and ``cy0, cy1, cx0, cx1`` (its core), sorted by
-        frame. Crops may overlap; :func:`_owned` removes the duplicate detections.
+        frame, in full-resolution pixels, multiples of ``BIN``. Crops may overlap;
+        :func:`_owned` removes the duplicate detections.
     """
     f, k = COARSE_FACTOR, _coarse_box(params, pixel_size_um)
-    coarse = _box(_bin(raw, f) - model.coarse_background, k)
+    coarse = _bin(braw, f // BIN)
+    coarse -= model.coarse_background
+    coarse = _box(coarse, k)
     thr = COARSE_THRESHOLD_FRACTION * params.threshold_sigma * model.coarse_sigma
     struct = np.zeros((3, 3, 3), bool)
     struct[1] = True  # connect within a frame only
@@ -422,7 +441,7 @@ def _active_crops(raw: np.ndarray, model: BlockModel, *, params: DetectParams,
         return np.zeros((0, 9), int)
     box = np.array([(s[0].start, s[1].start, s[1].stop, s[2].start, s[2].stop)
                     for s in ndi.find_objects(lab)])
-    ny, nx = raw.shape[-2:]
+    ny, nx = shape[0] - shape[0] % BIN, shape[1] - shape[1] % BIN
     core = np.column_stack([box[:, 1] * f, np.minimum((box[:, 2] + k - 1) * f, ny),
                             box[:, 3] * f, np.minimum((box[:, 4] + k - 1) * f, nx)])
     crops = np.column_stack([
@@ -498,23 +517,30 @@ def _layout(crops: np.ndarray, gap: int, width: int) -> tuple[np.ndarray, tuple[
 
 
 def _batches(crops: np.ndarray, gap: int) -> list[np.ndarray]:
-    """Split crops into groups whose mosaic stays below ``MAX_CANVAS_PX``."""
+    """Split crops into groups (index arrays) whose mosaic stays below ``MAX_CANVAS_PX``."""
     area = (crops[:, 2] - crops[:, 1] + gap) * (crops[:, 4] - crops[:, 3] + gap)
     groups, cur, tot = [], [], 0
-    for i, a in enumerate(area):
+    for i, a in enumerate(area.tolist()):
         if cur and tot + a > MAX_CANVAS_PX:
-            groups.append(crops[cur])
+            groups.append(np.array(cur))
             cur, tot = [], 0
         cur.append(i)
         tot += a
     if cur:
-        groups.append(crops[cur])
+        groups.append(np.array(cur))
     return groups
 
 
-def _mosaic(raw: np.ndarray, background: np.ndarray, crops: np.ndarray,
+def _mosaic(resid: np.ndarray, crops: np.ndarray,
             gap: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Residual crops packed into one image separated by zero gaps.
+
+    Parameters
+    ----------
+    resid : ndarray, shape (n, Yb, Xb), float32
+        Binned background-subtracted chunk.
+    crops : ndarray of int, shape (m, >= 5)
+        ``t, y0, y1, x0, x1`` in binned pixels.
 
     Returns
     -------
@@ -530,10 +556,9 @@ def _mosaic(raw: np.ndarray, background: np.ndarray, crops: np.ndarray,
     origin, shape = _layout(crops, gap, width)
     canvas = np.zeros(shape, np.float32)
     owner = np.full(shape, -1, np.int32)
-    for i, (t, y0, y1, x0, x1) in enumerate(crops[:, :5]):
-        oy, ox = origin[i]
-        dst = canvas[oy:oy + y1 - y0, ox:ox + x1 - x0]
-        np.subtract(raw[t, y0:y1, x0:x1], background[y0:y1, x0:x1], out=dst, dtype=np.float32)
+    for i, (t, y0, y1, x0, x1) in enumerate(crops[:, :5].tolist()):
+        oy, ox = origin[i].tolist()
+        canvas[oy:oy + y1 - y0, ox:ox + x1 - x0] = resid[t, y0:y1, x0:x1]
         owner[oy:oy + y1 - y0, ox:ox + x1 - x0] = i
     return canvas, owner, origin
 
@@ -548,60 +573,107 @@ def _separated(filt: np.ndarray, p: np.ndarray, q: np.ndarray, depth: float) -> 
     return bool(filt[rr, cc].min() < depth * min(filt[p[0], p[1]], filt[q[0], q[1]]))
 
 
-def _split_region(filt: np.ndarray, lab: np.ndarray, region: int, sl: tuple[slice, ...],
-                  peaks: np.ndarray, next_label: int) -> int:
-    """Split one region by watershed from its well-separated maxima; returns next label.
-
-    ``peaks`` (k, 2) are the region's local maxima, brightest first; a maximum becomes a
-    marker when the profile to every accepted marker dips below ``SPLIT_DEPTH``.
-    """
+def _markers(filt: np.ndarray, peaks: np.ndarray) -> list[np.ndarray]:
+    """Of a region's local maxima ``peaks`` (k, 2), brightest first, the watershed markers:
+    a maximum is accepted when the profile to every accepted marker dips below
+    ``SPLIT_DEPTH``."""
     markers = [peaks[0]]
     for pk in peaks[1:]:
         if all(_separated(filt, pk, m, SPLIT_DEPTH) for m in markers):
             markers.append(pk)
-    if len(markers) < 2:
-        return next_label
-    mask = lab[sl] == region
-    seeds = np.zeros(mask.shape, np.int32)
-    for i, (r, c) in enumerate(markers):
-        seeds[r - sl[0].start, c - sl[1].start] = i + 1
-    ws = watershed(-filt[sl], seeds, mask=mask)
-    sub = lab[sl]
-    for i in range(2, len(markers) + 1):
-        sub[ws == i] = next_label
-        next_label += 1
-    return next_label
+    return markers
 
 
-def _split_merged(filt: np.ndarray, lab: np.ndarray, n: int, *, high: float,
-                  size: int) -> int:
-    """Split regions holding several distinct objects (touching cells); in place.
+def _local_maxima(fv: np.ndarray, cand: np.ndarray, width: int, size: int) -> np.ndarray:
+    """Of flat indices ``cand`` of an image ``width`` wide (flattened: ``fv``), those equal
+    to the maximum of their ``size`` x ``size`` neighbourhood.
 
-    Local maxima are pixels equal to the ``size`` x ``size`` maximum and above ``high``;
-    only regions with two or more are examined. Returns the new number of labels.
+    Same result as ``filt == maximum_filter(filt, size)`` at those pixels, but by gathers
+    of the candidates' neighbours only (the candidates lie at least ``size // 2`` pixels
+    inside the image). The nearest neighbours are compared first, so most candidates are
+    rejected after a few gathers.
     """
-    is_max = (filt == ndi.maximum_filter(filt, size=size)) & (lab > 0) & (filt > high)
-    my, mx = np.nonzero(is_max)
-    if my.size < 2:
+    r = size // 2
+    offs = sorted(((dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1)
+                   if dy or dx), key=lambda o: o[0] ** 2 + o[1] ** 2)
+    v = fv[cand]
+    for dy, dx in offs:
+        keep = v >= fv[cand + (dy * width + dx)]
+        cand, v = cand[keep], v[keep]
+        if cand.size == 0:
+            break
+    return cand
+
+
+def _split_merged(filt: np.ndarray, lab: np.ndarray, idx: np.ndarray, lab_idx: np.ndarray,
+                  n: int, *, high: float, size: int) -> int:
+    """Split regions holding several distinct objects (touching cells); ``lab`` in place.
+
+    ``idx`` are the flat indices of the labelled pixels, ``lab_idx`` their labels. Local
+    maxima are pixels equal to the ``size`` x ``size`` maximum and above ``high``; only
+    regions with two or more are examined. Returns the new number of labels.
+    """
+    fv = filt.ravel()
+    cand = idx[fv[idx] > high]
+    if cand.size < 2:
         return n
-    ml = lab[my, mx]
+    mxs = _local_maxima(fv, cand, filt.shape[1], size)
+    if mxs.size < 2:
+        return n
+    ml = lab.ravel()[mxs]
     counts = np.bincount(ml, minlength=n + 1)
-    next_label = n + 1
     multi = np.flatnonzero(counts >= 2)
     if multi.size == 0:
         return n
-    boxes = ndi.find_objects(lab, max_label=n)
-    for region in multi:
-        sel = np.flatnonzero(ml == region)
-        sel = sel[np.argsort(-filt[my[sel], mx[sel]], kind="stable")]
-        next_label = _split_region(filt, lab, region, boxes[region - 1],
-                                   np.column_stack([my[sel], mx[sel]]), next_label)
-    return next_label - 1
+    # all regions to split are flooded by one watershed call (one call per region costs
+    # ~0.5 ms of overhead) on a strip of their bounding boxes side by side, one empty
+    # column apart
+    my, mx = np.divmod(mxs, filt.shape[1])
+    seed_pos, seed_region = [], []
+    for region in multi.tolist():
+        s = np.flatnonzero(ml == region)
+        s = s[np.argsort(-fv[mxs[s]], kind="stable")]
+        markers = _markers(filt, np.column_stack([my[s], mx[s]]))
+        if len(markers) >= 2:
+            seed_pos.extend(markers)
+            seed_region.extend([region] * len(markers))
+    if not seed_pos:
+        return n
+    seed_region = np.asarray(seed_region)
+    pos = np.asarray(seed_pos)
+    split = np.unique(seed_region)
+    sel = idx[np.isin(lab_idx, split)]
+    reg = np.searchsorted(split, lab.ravel()[sel])
+    order = np.argsort(reg, kind="stable")
+    sel, reg = sel[order], reg[order]
+    rows, cols = np.divmod(sel, filt.shape[1])
+    starts = np.flatnonzero(np.r_[True, reg[1:] != reg[:-1]])
+    r0 = np.minimum.reduceat(rows, starts)
+    c0 = np.minimum.reduceat(cols, starts)
+    h = np.maximum.reduceat(rows, starts) - r0 + 1
+    w = np.maximum.reduceat(cols, starts) - c0 + 1
+    off = np.r_[0, np.cumsum(w + 1)[:-1]]
+    sr, sc = rows - r0[reg], cols - c0[reg] + off[reg]
+    strip = np.zeros((int(h.max()), int(off[-1] + w[-1])), np.float32)
+    mask = np.zeros(strip.shape, bool)
+    strip[sr, sc] = -fv[sel]
+    mask[sr, sc] = True
+    seeds = np.zeros(strip.shape, np.int32)
+    sreg = np.searchsorted(split, seed_region)
+    seeds[pos[:, 0] - r0[sreg], pos[:, 1] - c0[sreg] + off[sreg]] = np.arange(1, len(pos) + 1)
+    ws = watershed(strip, seeds, mask=mask)
+    # the first (brightest) marker of a region keeps its label; the others get new ones
+    first = np.r_[True, seed_region[1:] != seed_region[:-1]]
+    new = np.zeros(len(pos) + 1, lab.dtype)
+    new[1:] = seed_region
+    new[1:][~first] = n + 1 + np.arange(int((~first).sum()))
+    lab[rows, cols] = new[ws[sr, sc]]
+    return n + int((~first).sum())
 
 
 def _regions(filt: np.ndarray, owner: np.ndarray, *, high: float, low: float,
-             min_area: int, max_area: int,
-             split_size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+             min_area: float, max_area: float, split_size: int,
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Hysteresis regions of a filtered mosaic, merged objects split, area-filtered.
 
     Returns
@@ -616,11 +688,15 @@ def _regions(filt: np.ndarray, owner: np.ndarray, *, high: float, low: float,
     lab, n = ndi.label((filt > low) & (owner >= 0))
     if n == 0:
         return np.zeros(0, int), np.zeros(0, int), np.zeros(0, np.float32)
-    n = _split_merged(filt, lab, n, high=high, size=split_size)
     idx = np.flatnonzero(lab)
     lab_idx = lab.ravel()[idx]
+    n_split = _split_merged(filt, lab, idx, lab_idx, n, high=high, size=split_size)
+    if n_split != n:
+        lab_idx = lab.ravel()[idx]
+        n = n_split
+    fi = filt.ravel()[idx]
     peak = np.full(n + 1, -np.inf, np.float32)
-    np.maximum.at(peak, lab_idx, filt.ravel()[idx])
+    np.maximum.at(peak, lab_idx, fi)
     peak = peak[1:]
     area = np.bincount(lab_idx, minlength=n + 1)[1:]
     keep = (peak > high) & (area >= min_area) & (area <= max_area)
@@ -654,21 +730,23 @@ def _moments(yy: np.ndarray, xx: np.ndarray, lab: np.ndarray, w_centre: np.ndarr
         ``axis_major_length``); ``orientation_deg`` (major axis, from +x towards +y, in
         (-90, 90]). The centre falls back to the pixels' mean where the weights sum to <= 0.
     """
-    cnt = np.maximum(np.bincount(lab, minlength=n), 1).astype(np.float64)
-    ref_y, ref_x = np.bincount(lab, yy, n) / cnt, np.bincount(lab, xx, n) / cnt
-    dy, dx = yy - ref_y[lab], xx - ref_x[lab]
+    # raw sums (no reference point): coordinates are < 1e5 px, float64 keeps ~1e-6 px
     wc = w_centre.astype(np.float64)
     sc = np.bincount(lab, wc, n)
     ok = sc > 0
     sc = np.where(ok, sc, 1.0)
-    cy = ref_y + np.where(ok, np.bincount(lab, wc * dy, n) / sc, 0.0)
-    cx = ref_x + np.where(ok, np.bincount(lab, wc * dx, n) / sc, 0.0)
+    cy, cx = np.bincount(lab, wc * yy, n) / sc, np.bincount(lab, wc * xx, n) / sc
+    if not ok.all():
+        cnt = np.maximum(np.bincount(lab, minlength=n), 1)
+        cy = np.where(ok, cy, np.bincount(lab, yy, n) / cnt)
+        cx = np.where(ok, cx, np.bincount(lab, xx, n) / cnt)
     ws = w_shape.astype(np.float64)
     ss = np.maximum(np.bincount(lab, ws, n), 1e-12)
-    my, mx = np.bincount(lab, ws * dy, n) / ss, np.bincount(lab, ws * dx, n) / ss
-    cyy = np.bincount(lab, ws * dy * dy, n) / ss - my**2
-    cxx = np.bincount(lab, ws * dx * dx, n) / ss - mx**2
-    cxy = np.bincount(lab, ws * dx * dy, n) / ss - mx * my
+    wy, wx = ws * yy, ws * xx
+    my, mx = np.bincount(lab, wy, n) / ss, np.bincount(lab, wx, n) / ss
+    cyy = np.bincount(lab, wy * yy, n) / ss - my**2
+    cxx = np.bincount(lab, wx * xx, n) / ss - mx**2
+    cxy = np.bincount(lab, wx * yy, n) / ss - mx * my
     mean, diff = 0.5 * (cxx + cyy), np.sqrt((0.5 * (cxx - cyy)) ** 2 + cxy**2)
     ang = np.degrees(0.5 * np.arctan2(2 * cxy, cxx - cyy))
     return {"y": cy, "x": cx,
@@ -677,39 +755,121 @@ def _moments(yy: np.ndarray, xx: np.ndarray, lab: np.ndarray, w_centre: np.ndarr
             "orientation_deg": np.where(ang <= -90, ang + 180, ang)}
 
 
-def _measure_mosaic(canvas: np.ndarray, owner: np.ndarray, origin: np.ndarray,
-                    crops: np.ndarray, model: BlockModel, *, params: DetectParams,
-                    sigma: float) -> dict[str, np.ndarray]:
-    """Filter, threshold, label and measure one mosaic; image coordinates out.
+def _children(filt: np.ndarray, idx: np.ndarray, b: int) -> tuple[np.ndarray, np.ndarray,
+                                                                   np.ndarray]:
+    """The b x b full-resolution pixels of binned mosaic pixels ``idx`` and the filtered
+    image bilinearly interpolated at their centres.
 
-    The centre is the mean of the *unclipped* residual over the region's core, the pixels
-    above ``CENTROID_FRACTION`` of its filtered peak: on synthetic rods at per-pixel SNR
-    2-4 this gave 0.04-0.08 µm RMSE, 10-35 % lower than the whole hysteresis region,
-    clipped (>= 0) weights, the filtered or a lightly (sigma 1 px) filtered image,
+    Returns ``dy, dx`` (b * b,) offsets of the children within their binned pixel and
+    ``value`` (b * b, len(idx)). The interpolation reads the 8 neighbours of each binned
+    pixel (``idx`` lie inside the mosaic, away from its border).
+    """
+    fv = filt.ravel()
+    width = filt.shape[1]
+    d = np.arange(b)
+    off = (d + 0.5) / b - 0.5  # child centre in binned px, relative to its parent's
+    a = np.abs(off).astype(np.float32)
+    step = np.sign(off).astype(int)
+    f0 = fv[idx]
+    vals, dys, dxs = [], [], []
+    for iy in range(b):
+        for ix in range(b):
+            ay, ax, sy, sx = a[iy], a[ix], step[iy] * width, step[ix]
+            v = (1 - ay) * (1 - ax) * f0
+            if ay:
+                v = v + ay * (1 - ax) * fv[idx + sy]
+            if ax:
+                v = v + (1 - ay) * ax * fv[idx + sx]
+            if ay and ax:
+                v = v + ay * ax * fv[idx + sy + sx]
+            vals.append(v)
+            dys.append(iy)
+            dxs.append(ix)
+    return np.array(dys), np.array(dxs), np.stack(vals)
+
+
+class _HotPixels:
+    """Hot-pixel corrections of a raw chunk: added to its binned copy ``braw`` (in place)
+    and, by :meth:`residual`, to full-resolution pixels read from ``raw``."""
+
+    def __init__(self, raw: np.ndarray, model: BlockModel, b: int, braw: np.ndarray):
+        self.raw, self.background = raw, model.background
+        self.flat = raw.reshape(-1) if raw.flags.c_contiguous else None
+        self.delta = _hot_pixel_deltas(raw, model)
+        self.ids = None
+        if self.delta.shape[1]:
+            hy, hx = model.hot_y, model.hot_x
+            ok = (hy // b < braw.shape[1]) & (hx // b < braw.shape[2])
+            np.add.at(braw, (slice(None), hy[ok] // b, hx[ok] // b), self.delta[:, ok])
+            self.ids = np.full(raw.shape[1:], -1, np.int32)
+            self.ids[hy, hx] = np.arange(hy.size)
+
+    def residual(self, t: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Background-subtracted, hot-pixel corrected values of pixels (t, y, x), float32."""
+        _, ny, nx = self.raw.shape
+        if self.flat is not None:
+            v = self.flat[(t * ny + y) * nx + x]
+        else:
+            v = self.raw[t, y, x]
+        w = v.astype(np.float32) - self.background.ravel()[y * nx + x]
+        if self.ids is not None:
+            h = self.ids.ravel()[y * nx + x]
+            k = np.flatnonzero(h >= 0)
+            if k.size:
+                w[k] += self.delta[t[k], h[k]]
+        return w
+
+
+def _measure_mosaic(canvas: np.ndarray, owner: np.ndarray, origin: np.ndarray,
+                    crops: np.ndarray, raw: np.ndarray, hot: _HotPixels,
+                    model: BlockModel, *, params: DetectParams,
+                    sigma: float) -> dict[str, np.ndarray]:
+    """Filter, threshold, label and measure one (binned) mosaic; image coordinates out.
+
+    The mosaic holds the residual block-summed ``BIN`` x ``BIN``; ``sigma`` is the matched
+    filter's sigma in binned pixels and ``crops`` are in binned pixels. Thresholds and
+    labels are found on the binned image; each region's pixels are then mapped back to
+    their ``BIN`` x ``BIN`` full-resolution children, whose filtered value is bilinearly
+    interpolated from the binned filtered image.
+
+    The centre is the mean of the *unclipped* full-resolution residual (``raw`` minus
+    the background, hot pixels corrected) over the region's core, the children above
+    ``CENTROID_FRACTION`` of its filtered peak: on synthetic rods at per-pixel SNR 2-4
+    this gave 0.04-0.08 µm RMSE, 10-35 % lower than the whole hysteresis region, clipped
+    (>= 0) weights, the filtered or a lightly (sigma 1 px) filtered image,
     Gaussian-windowed centroids or the filtered peak.
     """
+    b = BIN
     filt = matched_filter(canvas, sigma)
     fs = model.filtered_sigma
     low = min(params.low_threshold_sigma, params.threshold_sigma) * fs
     idx, lab, peak = _regions(filt, owner, high=params.threshold_sigma * fs, low=low,
-                              min_area=params.min_area_px, max_area=params.max_area_px,
+                              min_area=params.min_area_px / b**2,
+                              max_area=params.max_area_px / b**2,
                               split_size=2 * int(round(sigma)) + 1)
     n = len(peak)
-    resid = canvas.ravel()[idx]
-    core = filt.ravel()[idx] > CENTROID_FRACTION * peak[lab]
-    yy, xx = np.divmod(idx[core], canvas.shape[1])
-    w = resid[core]
-    mom = _moments(yy.astype(np.float64), xx.astype(np.float64), lab[core], w,
+    crop_of_px = owner.ravel()[idx]
+    my, mx = np.divmod(idx, canvas.shape[1])
+    hy = my - origin[crop_of_px, 0] + crops[crop_of_px, 1]
+    hx = mx - origin[crop_of_px, 1] + crops[crop_of_px, 3]
+    if b == 1:
+        core = (filt.ravel()[idx] > CENTROID_FRACTION * peak[lab])[None]
+        dys = dxs = np.zeros(1, int)
+    else:
+        dys, dxs, val = _children(filt, idx, b)
+        core = val > CENTROID_FRACTION * peak[lab]
+    k, j = np.nonzero(core)
+    yy, xx = b * hy[j] + dys[k], b * hx[j] + dxs[k]
+    w = hot.residual(crops[crop_of_px[j], 0], yy, xx)
+    mom = _moments(yy.astype(np.float64), xx.astype(np.float64), lab[j], w,
                    np.clip(w, 0, None), n)
     crop_of = np.zeros(n, int)
-    crop_of[lab] = owner.ravel()[idx]
-    c = crops[crop_of]
+    crop_of[lab] = crop_of_px
     return {
-        "frame": c[:, 0], "crop": crop_of,
-        "x_px": mom["x"] - origin[crop_of, 1] + c[:, 3],
-        "y_px": mom["y"] - origin[crop_of, 0] + c[:, 1],
-        "intensity": np.bincount(lab, resid.astype(np.float64), n),
-        "area_px": np.bincount(lab, minlength=n),
+        "frame": crops[crop_of, 0], "crop": crop_of,
+        "x_px": mom["x"], "y_px": mom["y"],
+        "intensity": np.bincount(lab, canvas.ravel()[idx].astype(np.float64), n),
+        "area_px": b * b * np.bincount(lab, minlength=n),
         "major_px": mom["major"], "minor_px": mom["minor"],
         "orientation_deg": mom["orientation_deg"], "snr": peak / fs,
     }
@@ -718,25 +878,32 @@ def _measure_mosaic(canvas: np.ndarray, owner: np.ndarray, origin: np.ndarray,
 def _detect_chunk(raw: np.ndarray, model: BlockModel, *, params: DetectParams,
                   pixel_size_um: float) -> dict[str, np.ndarray]:
     """Detections of one chunk (n, Y, X) of raw frames; ``frame`` relative to the chunk."""
-    sigma = matched_sigma_px(params, pixel_size_um)
-    gap = int(np.ceil(TRUNCATE * sigma))
+    b = BIN
+    sigma = matched_sigma_px(params, pixel_size_um) / b
+    gap = int(np.ceil(TRUNCATE * sigma))  # binned px
+    n, ny, nx = raw.shape
+    braw = _bin(raw, b)
+    hot = _HotPixels(raw, model, b, braw)
     if params.tile_skip:
         # margin: the filter radius plus one coarse pixel for regions that grow past the
         # active coarse pixels, so the filtered values there equal the full pass's
-        crops = _active_crops(raw, model, params=params, pixel_size_um=pixel_size_um,
-                              margin=gap + COARSE_FACTOR)
+        crops = _active_crops(braw, model, params=params, pixel_size_um=pixel_size_um,
+                              margin=b * gap + COARSE_FACTOR, shape=(ny, nx))
     else:
-        crops = _full_crops(*raw.shape)
-    parts, first = [], 0
-    for group in _batches(crops, gap) if len(crops) else []:
-        canvas, owner, origin = _mosaic(raw, model.background, group, gap)
-        part = _measure_mosaic(canvas, owner, origin, group, model, params=params,
-                               sigma=sigma)
-        part["crop"] = part["crop"] + first
-        first += len(group)
-        parts.append(part)
-    if not parts:
+        crops = _full_crops(n, ny - ny % b, nx - nx % b)
+    if not len(crops):
         return {}
+    resid = braw
+    resid -= _bin(model.background[None], b)[0]
+    bcrops = crops.copy()
+    bcrops[:, 1:5] //= b
+    parts = []
+    for sel in _batches(bcrops, gap):
+        canvas, owner, origin = _mosaic(resid, bcrops[sel], gap)
+        part = _measure_mosaic(canvas, owner, origin, bcrops[sel], raw, hot, model,
+                               params=params, sigma=sigma)
+        part["crop"] = sel[part["crop"]]
+        parts.append(part)
     d = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     keep = _owned(d["frame"], d.pop("crop"), d["x_px"], d["y_px"], crops)
     return {k: v[keep] for k, v in d.items()}
@@ -809,8 +976,8 @@ def detect_channel(frames: Any, *, params: DetectParams, pixel_size_um: float,
                             start=b0, stop=b1)
         for c0 in range(b0, b1, params.chunk_frames):
             c1 = min(b1, c0 + params.chunk_frames)
-            raw = _fix_hot_pixels(np.asarray(frames[c0:c1]), model)
-            part = _detect_chunk(raw, model, params=params, pixel_size_um=pixel_size_um)
+            part = _detect_chunk(np.asarray(frames[c0:c1]), model, params=params,
+                                 pixel_size_um=pixel_size_um)
             if part:
                 part["frame"] = part["frame"] + c0
             parts.append(part)

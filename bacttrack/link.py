@@ -86,12 +86,45 @@ def link_channel(detections: pd.DataFrame, *, params: LinkParams, fps: float,
         for axis in ("x", "y"):
             if f"{axis}_px" not in df:
                 df[f"{axis}_px"] = df[f"{axis}_um"] / pixel_size_um
-    vx, vy = drift_um_s if (params.predictive and drift_um_s is not None) else (0.0, 0.0)
     t = df["frame"].to_numpy(float) / fps
-    df["_x"] = df["x_um"].to_numpy(float) - vx * t
-    df["_y"] = df["y_um"].to_numpy(float) - vy * t
-    linked = _link(df, params.max_speed_um_s / fps, params.memory_frames)
+    if not params.predictive:
+        return _link_in_frame(df, t, (0.0, 0.0), params.max_speed_um_s / fps, params)
+    if drift_um_s is None or not any(drift_um_s):
+        # no drift given: a wide first pass measures the common motion of all objects
+        # (the flow), then the narrow co-moving pass below links without swaps
+        first = _link_in_frame(df, t, (0.0, 0.0), params.max_speed_um_s / fps, params)
+        drift_um_s = common_velocity(first, fps=fps)
+    return _link_in_frame(df, t, drift_um_s, params.max_swim_speed_um_s / fps, params)
+
+
+def _link_in_frame(df: pd.DataFrame, t: np.ndarray, drift_um_s: tuple[float, float],
+                   search_range: float, params: LinkParams) -> pd.DataFrame:
+    """Link in the frame moving at ``drift_um_s``; positions restored afterwards."""
+    vx, vy = drift_um_s
+    work = df.copy()
+    work["_x"] = work["x_um"].to_numpy(float) - vx * t
+    work["_y"] = work["y_um"].to_numpy(float) - vy * t
+    linked = _link(work, search_range, params.memory_frames)
     return _finish(linked.drop(columns=["_x", "_y"]), params.min_track_frames)
+
+
+def common_velocity(tracks: pd.DataFrame, *, fps: float) -> tuple[float, float]:
+    """Median frame-to-frame velocity over all linked steps (µm/s); (0, 0) if too few.
+
+    Swimmers' own directions average out in the median; what remains is the motion that
+    every object shares, the flow drift.
+    """
+    if len(tracks) < 2:
+        return (0.0, 0.0)
+    tr = tracks.sort_values(["track_id", "frame"])
+    same = tr["track_id"].to_numpy()[1:] == tr["track_id"].to_numpy()[:-1]
+    dt = np.diff(tr["frame"].to_numpy()) / fps
+    ok = same & (dt > 0)
+    if ok.sum() < 10:
+        return (0.0, 0.0)
+    vx = np.diff(tr["x_um"].to_numpy())[ok] / dt[ok]
+    vy = np.diff(tr["y_um"].to_numpy())[ok] / dt[ok]
+    return (float(np.median(vx)), float(np.median(vy)))
 
 
 def _finish(linked: pd.DataFrame, min_frames: int) -> pd.DataFrame:

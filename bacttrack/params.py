@@ -159,12 +159,17 @@ class LinkParams(_Params):
     # swimming + drift); search range = max_speed / fps. 150 µm/s: the real recording's
     # swimmer drifts at ~70 µm/s, and a one-frame gap (memory) then needs 1.4 µm.
     max_speed_um_s: float = 150.0
+    # largest speed relative to the flow when linking in the co-moving frame (the drift
+    # given, or measured by a wide first pass): swimming (<= ~40 µm/s) plus noise, and
+    # enough for a 1-2 frame gap; a narrow range is what prevents swaps between cells
+    max_swim_speed_um_s: float = 80.0
     memory_frames: int = 3
     min_track_frames: int = 5
     predictive: bool = True  # link in the co-moving frame when a drift velocity is given
 
     def validate(self) -> None:
         _check(self.max_speed_um_s > 0, "max_speed_um_s", "must be > 0")
+        _check(self.max_swim_speed_um_s > 0, "max_swim_speed_um_s", "must be > 0")
         _check(self.memory_frames >= 0, "memory_frames", "must be >= 0")
         _check(self.min_track_frames >= 1, "min_track_frames", "must be >= 1")
 

@@ -250,3 +250,36 @@ def test_synth_bundle_rmse(scene):
 
 def test_module_constants_documented():
     assert 0 < detect.CENTROID_FRACTION < 1 and 0 < detect.SPLIT_DEPTH < 1
+
+
+def test_local_maxima_equal_maximum_filter():
+    rng = np.random.default_rng(5)
+    img = ndi.gaussian_filter(rng.normal(size=(60, 70)), 2).astype(np.float32)
+    for size in (3, 5, 7):
+        r = size // 2
+        inner = np.zeros(img.shape, bool)
+        inner[r:-r, r:-r] = True
+        cand = np.flatnonzero(inner & (img > 0))
+        got = detect._local_maxima(img.ravel(), cand, img.shape[1], size)
+        ref = np.flatnonzero(inner & (img > 0) & (img == ndi.maximum_filter(img, size)))
+        np.testing.assert_array_equal(np.sort(got), ref)
+
+
+def test_binned_pass_matches_full_resolution(rods, monkeypatch):
+    stack, truth = rods
+    binned = detect_channel(stack, params=DetectParams.red(), pixel_size_um=PX)
+    monkeypatch.setattr(detect, "BIN", 1)
+    full = detect_channel(stack, params=DetectParams.red(), pixel_size_um=PX)
+    dist = match(binned, full, radius=3.0)
+    assert np.isfinite(dist).mean() >= 0.99
+    assert np.sqrt(np.mean(dist[np.isfinite(dist)] ** 2)) * PX < 0.02  # µm
+    assert abs(len(binned) - len(full)) <= max(2, 0.01 * len(full))
+
+
+def test_input_frames_are_not_modified(rods):
+    stack, _ = rods
+    hot = stack.copy()
+    hot[:, 40, 250] = 4000
+    before = hot.copy()
+    detect_channel(hot, params=DetectParams.red(), pixel_size_um=PX)
+    np.testing.assert_array_equal(hot, before)
