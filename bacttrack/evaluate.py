@@ -99,19 +99,29 @@ def detection_scores(found: pd.DataFrame, truth: pd.DataFrame, *, xy: tuple[str,
 
 def identity_switches(tracks: pd.DataFrame, truth: pd.DataFrame, *,
                       max_dist_um: float = 1.0) -> dict[str, float]:
-    """Count changes of the matched track id along each truth cell (per 1000 cell-frames)."""
+    """Identity errors of linked tracks against the truth (per 1000 matched cell-frames).
+
+    - ``swaps``: a track that continues on a different truth cell (the identity switch
+      proper: the track now carries another cell);
+    - ``fragments``: a truth cell whose matched track id changes (a broken track picked
+      up by a new one; a lost identity, not a wrong one);
+    - ``switches``: their sum.
+    """
     vis = truth[truth["visible"].astype(bool)]
     m = match_positions(tracks, vis, max_dist_um=max_dist_um, found_id="track_id")
     m = m.sort_values(["truth", "frame"])
     same_cell = m["truth"].to_numpy()[1:] == m["truth"].to_numpy()[:-1]
     changed = m["found"].to_numpy()[1:] != m["found"].to_numpy()[:-1]
-    # a track that jumps between truth cells is also a switch
     mt = m.sort_values(["found", "frame"])
     same_trk = mt["found"].to_numpy()[1:] == mt["found"].to_numpy()[:-1]
     jumped = mt["truth"].to_numpy()[1:] != mt["truth"].to_numpy()[:-1]
-    n = int((same_cell & changed).sum() + (same_trk & jumped).sum())
-    return {"switches": n, "cell_frames": len(m),
-            "per_1000": 1000.0 * n / max(len(m), 1)}
+    frag = int((same_cell & changed).sum())
+    swaps = int((same_trk & jumped).sum())
+    n = max(len(m), 1)
+    return {"swaps": swaps, "fragments": frag, "switches": swaps + frag,
+            "cell_frames": len(m), "swaps_per_1000": 1000.0 * swaps / n,
+            "fragments_per_1000": 1000.0 * frag / n,
+            "per_1000": 1000.0 * (swaps + frag) / n}
 
 
 def _matched_frames(frames: pd.DataFrame, truth: pd.DataFrame, max_dist_um: float):

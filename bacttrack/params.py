@@ -161,8 +161,8 @@ class LinkParams(_Params):
     max_speed_um_s: float = 150.0
     # largest speed relative to the flow when linking in the co-moving frame (the drift
     # given, or measured by a wide first pass): swimming (<= ~40 µm/s) plus noise, and
-    # enough for a 1-2 frame gap; a narrow range is what prevents swaps between cells
-    max_swim_speed_um_s: float = 80.0
+    # enough for a 3-frame gap (memory); a narrower range than max_speed prevents swaps
+    max_swim_speed_um_s: float = 110.0
     memory_frames: int = 3
     min_track_frames: int = 5
     predictive: bool = True  # link in the co-moving frame when a drift velocity is given
