@@ -73,6 +73,13 @@ def run_scene(scene: Scene, workdir: Path, *, accuracy: bool = True,
     t_imp = time.perf_counter()
     import pandas as pd
 
+    # the stages' heavy dependencies, so that their import is not timed as analysis
+    import scipy.optimize  # noqa: F401
+    import skimage.registration  # noqa: F401
+    import skimage.segmentation  # noqa: F401
+    import trackpy  # noqa: F401
+
+    from . import angles, detect, drift, link, modes, pair, runs, stack, stats  # noqa: F401
     from .evaluate import detection_scores, mode_scores
     from .params import PipelineParams
     from .pipeline import analyse, open_input

@@ -941,6 +941,17 @@ def _check_stack(frames: Any) -> tuple[int, int, int]:
     return int(shape[0]), int(shape[1]), int(shape[2])
 
 
+# pixels processed at once: bounds the float32 work arrays (about 10 per pixel) to a
+# few hundred MB per channel whatever the frame size
+CHUNK_PIXELS = 1 << 23
+
+
+def chunk_length(params: DetectParams, shape_yx: tuple[int, int]) -> int:
+    """Frames per chunk: ``params.chunk_frames``, fewer for large frames."""
+    ny, nx = shape_yx
+    return max(1, min(params.chunk_frames, CHUNK_PIXELS // max(ny * nx, 1)))
+
+
 def detect_channel(frames: Any, *, params: DetectParams, pixel_size_um: float,
                    progress: Callable[[int, int], None] | None = None) -> pd.DataFrame:
     """Detect the objects of one channel in every frame.
@@ -974,8 +985,9 @@ def detect_channel(frames: Any, *, params: DetectParams, pixel_size_um: float,
         b1 = min(n_frames, b0 + params.background_block_frames)
         model = block_model(frames, params=params, pixel_size_um=pixel_size_um,
                             start=b0, stop=b1)
-        for c0 in range(b0, b1, params.chunk_frames):
-            c1 = min(b1, c0 + params.chunk_frames)
+        step = chunk_length(params, frames.shape[1:])
+        for c0 in range(b0, b1, step):
+            c1 = min(b1, c0 + step)
             part = _detect_chunk(np.asarray(frames[c0:c1]), model, params=params,
                                  pixel_size_um=pixel_size_um)
             if part:
