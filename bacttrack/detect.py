@@ -943,7 +943,7 @@ def _check_stack(frames: Any) -> tuple[int, int, int]:
 
 # pixels processed at once: bounds the float32 work arrays (about 10 per pixel) to a
 # few hundred MB per channel whatever the frame size
-CHUNK_PIXELS = 1 << 23
+CHUNK_PIXELS = 1 << 22
 
 
 def chunk_length(params: DetectParams, shape_yx: tuple[int, int]) -> int:
