@@ -271,6 +271,25 @@ def _channels_summary(rec, params, timings, counts) -> dict[str, Any]:
     return {**provenance(rec, params), "counts": counts, "wall_time_s": timings}
 
 
+def _channel_tables(stack, red, green, params, out_dir, quiet, *, link: bool) -> None:
+    """`detect` (link=False) and `track` (link=True): per-channel tables + summary.json."""
+    from ._io import atomic_dir, write_csv, write_json
+    from .pipeline import TRACK_COLUMNS, _order, track_channels
+
+    report = _progress(quiet)
+    rec = _open(stack, red, green, params, report)
+    dets, trks, timings = track_channels(rec, params, progress=report, link=link)
+    tables = {f"tracks_{c}": _order(t, TRACK_COLUMNS, None) for c, t in trks.items()} \
+        if link else {f"detections_{c}": d for c, d in dets.items()}
+    counts = {name: (int(t.track_id.nunique()) if link and len(t) else len(t))
+              for name, t in tables.items()}
+    with atomic_dir(out_dir) as tmp:
+        for name, table in tables.items():
+            write_csv(table, tmp / f"{name}.csv")
+        write_json(_channels_summary(rec, params, timings, counts), tmp / "summary.json")
+    report(", ".join(f"{n} {k.replace('_', ' ')}" for k, n in counts.items()) + f" -> {out_dir}")
+
+
 @main.command()
 @input_options
 @config_options
@@ -279,19 +298,7 @@ def _channels_summary(rec, params, timings, counts) -> dict[str, Any]:
 @with_params
 def detect(stack, red, green, params, out_dir, quiet):
     """Per-channel detections: detections_red.csv, detections_green.csv."""
-    from ._io import atomic_dir, write_csv, write_json
-    from .pipeline import track_channels
-
-    report = _progress(quiet)
-    rec = _open(stack, red, green, params, report)
-    dets, _, timings = track_channels(rec, params, progress=report)
-    with atomic_dir(out_dir) as tmp:
-        for ch, det in dets.items():
-            write_csv(det, tmp / f"detections_{ch}.csv")
-        write_json(_channels_summary(rec, params, timings,
-                                     {f"detections_{c}": len(d) for c, d in dets.items()}),
-                   tmp / "summary.json")
-    report(", ".join(f"{len(d)} {c} detections" for c, d in dets.items()) + f" -> {out_dir}")
+    _channel_tables(stack, red, green, params, out_dir, quiet, link=False)
 
 
 @main.command()
@@ -302,18 +309,7 @@ def detect(stack, red, green, params, out_dir, quiet):
 @with_params
 def track(stack, red, green, params, out_dir, quiet):
     """Per-channel linked tracks: tracks_red.csv, tracks_green.csv, summary.json."""
-    from ._io import atomic_dir, write_csv, write_json
-    from .pipeline import TRACK_COLUMNS, _order, track_channels
-
-    report = _progress(quiet)
-    rec = _open(stack, red, green, params, report)
-    _, trks, timings = track_channels(rec, params, progress=report)
-    with atomic_dir(out_dir) as tmp:
-        for ch, trk in trks.items():
-            write_csv(_order(trk, TRACK_COLUMNS, None), tmp / f"tracks_{ch}.csv")
-        n = {f"tracks_{c}": int(t.track_id.nunique()) if len(t) else 0 for c, t in trks.items()}
-        write_json(_channels_summary(rec, params, timings, n), tmp / "summary.json")
-    report(", ".join(f"{v} {k.replace('_', ' ')}" for k, v in n.items()) + f" -> {out_dir}")
+    _channel_tables(stack, red, green, params, out_dir, quiet, link=True)
 
 
 @main.command()

@@ -97,21 +97,28 @@ def detect_and_link(
     pixel_size_um: float,
     fps: float,
     drift_um_s: tuple[float, float] | None = None,
-) -> tuple[pd.DataFrame, pd.DataFrame, dict[str, float]]:
-    """Detect one channel and link it; returns detections, tracks and stage times."""
+    link: bool = True,
+) -> tuple[pd.DataFrame, pd.DataFrame | None, dict[str, float]]:
+    """Detect one channel and (unless ``link=False``) link it.
+
+    Returns detections, tracks (None when not linked) and stage times.
+    """
     from .detect import detect_channel
     from .link import link_channel
 
     timer = Timer()
     det = timer("detect", detect_channel, frames_stack, params=detect_params,
                 pixel_size_um=pixel_size_um)
+    if not link:
+        return det, None, timer.seconds
     trk = timer("link", link_channel, det, params=link_params, fps=fps, drift_um_s=drift_um_s)
     return det, trk, timer.seconds
 
 
 def track_channels(recording: Any, params: PipelineParams, *,
                    drift_um_s: tuple[float, float] | None = None,
-                   progress: Progress = _silent) -> tuple[dict, dict, dict[str, float]]:
+                   progress: Progress = _silent,
+                   link: bool = True) -> tuple[dict, dict, dict[str, float]]:
     """Detect and link every channel present, the two channels in parallel threads.
 
     Returns ``(detections, tracks, timings)`` keyed by ``"red"`` / ``"green"``.
@@ -120,8 +127,9 @@ def track_channels(recording: Any, params: PipelineParams, *,
     if recording.green is not None:
         jobs["green"] = (recording.green, params.detect_green)
     kw = dict(link_params=params.link, pixel_size_um=recording.pixel_size_um,
-              fps=recording.fps, drift_um_s=drift_um_s)
-    progress(f"detecting and linking {', '.join(jobs)} ({recording.n_frames} frames)")
+              fps=recording.fps, drift_um_s=drift_um_s, link=link)
+    what = "detecting and linking" if link else "detecting"
+    progress(f"{what} {', '.join(jobs)} ({recording.n_frames} frames)")
     # scipy.ndimage and numpy release the GIL in the heavy loops, so threads overlap.
     with ThreadPoolExecutor(max_workers=len(jobs)) as pool:
         futures = {

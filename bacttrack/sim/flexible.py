@@ -582,11 +582,14 @@ def detect_mode(p_len_um: float, proj_um: float, torque_nnm: float, *,
     """Swimming mode from the body–bundle geometry.
 
     ``wrapped`` when the bundle centroid is within ``wrap_distance_um`` (1.1 µm, the
-    paper's experimental criterion) of the body centre, or when its projection on the body
-    axis lies within the body length (the bundle lies beside the body); otherwise ``push``
-    for positive (CCW) and ``pull`` for negative torque.
+    paper's experimental criterion) of the body centre, or when the flagellum is folded
+    along the body: its centroid lies past the body's mid-plane, on the side of the free
+    pole (``proj_um >= 0``; the centroid of an unfolded bundle lies ≈ 2.5 µm behind the
+    flagellated pole, ``proj_um ≈ −(L_b/2 + 1.4)``, and a hook bent by 90° still gives
+    ``proj_um ≈ −L_b/2``); otherwise ``push`` for positive (CCW) and ``pull`` for negative
+    torque.  ``body_length_um`` is kept for API compatibility.
     """
-    if p_len_um < wrap_distance_um or abs(proj_um) <= 0.5 * body_length_um:
+    if p_len_um < wrap_distance_um or proj_um >= 0.0:
         return "wrapped"
     return "push" if torque_nnm > 0 else "pull"
 

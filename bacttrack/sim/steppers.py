@@ -132,6 +132,10 @@ def run(
     state: SwimmerState | None = None,
     keep_states: bool = False,
     wall_limit_s: float | None = None,
+    adaptive: bool = False,
+    dt_max_s: float | None = None,
+    max_rot_rad: float = 0.1,
+    max_disp_frac: float = 0.25,
 ) -> tuple[pd.DataFrame, SwimmerState, dict[str, Any]]:
     """Integrate the flexible swimmer.
 
@@ -155,6 +159,15 @@ def run(
         Also return the sampled states in ``info["states"]``.
     wall_limit_s : float, optional
         Stop early (``info["truncated"] = True``) after this much wall time.
+    adaptive : bool, optional
+        Semi-implicit scheme only: adaptive step.  ``dt_s`` is the initial step; a step
+        is rejected and retried at half the step when the instability detector fires or
+        when it moves a node by more than ``max_disp_frac``·Δs or turns a triad (or the
+        body) by more than ``max_rot_rad``; after 5 accepted steps in a row the step grows
+        by 1.25 up to ``dt_max_s`` (default 10·``dt_s``).  ``info["dt_history"]`` holds
+        the accepted steps.
+    max_rot_rad, max_disp_frac : float, optional
+        Accuracy bounds of the adaptive step (per step).
 
     Returns
     -------
@@ -179,21 +192,27 @@ def run(
         raise ValueError("dt_s must be positive")
     if not params.mu > 0:
         raise ValueError("viscosity mu must be positive")
+    if adaptive and scheme != "semi-implicit":
+        raise ValueError("adaptive stepping needs scheme='semi-implicit'")
     sw = FlexibleSwimmer(params)
     s = sw.initial_state() if state is None else state.copy()
     s0 = s.copy()
     nsteps = max(1, int(round(duration_s / dt_s)))
     out_dt = output_interval_s if output_interval_s else duration_s / 100
-    every = max(1, int(round(out_dt / dt_s)))
+    if not adaptive:
+        out_dt = max(1, int(round(out_dt / dt_s))) * dt_s
+    out_dt = min(out_dt, duration_s)
+    dt_max = (10 * dt_s if dt_max_s is None else float(dt_max_s)) if adaptive else dt_s
+    dt_min = dt_s / 64
     rows: list[dict[str, Any]] = []
     states: list[SwimmerState] = []
     e_floor = params.a_bend * (params.kappa[0] ** 2 + params.kappa[2] ** 2) * params.length_um
     e_max = max(sw.energy(s), e_floor)
     last_angle, last_t = s.motor_angle, 0.0
+    ds = params.ds_um
 
-    def sample(k: int, st: SwimmerState) -> None:
+    def sample(t: float, st: SwimmerState) -> None:
         nonlocal last_angle, last_t
-        t = k * dt_s
         ob = sw.observables(st)
         rate = (st.motor_angle - last_angle) / (2 * np.pi * (t - last_t)) if t > last_t else 0.0
         last_angle, last_t = st.motor_angle, t
@@ -204,52 +223,101 @@ def run(
         if keep_states:
             states.append(st.copy())
 
-    sample(0, s)
+    def check(s_old: SwimmerState, s_new: SwimmerState) -> tuple[str | None, float]:
+        if not (np.all(np.isfinite(s_new.x)) and np.all(np.isfinite(s_new.q))
+                and np.all(np.isfinite(s_new.c)) and np.all(np.isfinite(s_new.r))):
+            return "non-finite state", math.nan
+        strain, hinge = sw.strain_measures(s_new)
+        en = sw.energy(s_new)
+        if strain > max_strain:
+            return f"strain {strain:.3g} beyond bound {max_strain}", en
+        if hinge > max_hinge_rad:
+            return f"hinge angle deviation {hinge:.3g} rad beyond {max_hinge_rad}", en
+        if en > 10 * e_max:
+            return f"elastic energy grew from {e_max:.3g} to {en:.3g}", en
+        return None, en
+
+    def accuracy(s_old: SwimmerState, s_new: SwimmerState) -> bool:
+        disp = float(np.max(np.linalg.norm(s_new.x - s_old.x, axis=1)))
+        rq = np.einsum("eij,ekj->eik", s_new.q, s_old.q)
+        cos_q = np.clip(0.5 * (np.einsum("eii->e", rq) - 1.0), -1.0, 1.0)
+        rb = s_new.r @ s_old.r.T
+        cos_b = np.clip(0.5 * (np.trace(rb) - 1.0), -1.0, 1.0)
+        rot = float(max(np.arccos(cos_q).max(), np.arccos(cos_b)))
+        return disp <= max_disp_frac * ds and rot <= max_rot_rad
+
+    sample(0.0, s)
     t0 = time.perf_counter()
     truncated = False
     k = 0
-    for k in range(1, nsteps + 1):
+    rejected = 0
+    t = 0.0
+    dt = dt_s
+    n_ok = 0
+    next_out = out_dt
+    dt_hist: list[float] = []
+    eps_t = 1e-9 * duration_s
+    while (t < duration_s - eps_t) if adaptive else (k < nsteps):
+        h = dt
+        if adaptive:
+            h = min(h, next_out - t, duration_s - t)
         if scheme == "explicit":
-            s_new = explicit_step(sw, s, dt_s)
+            s_new = explicit_step(sw, s, h)
         else:
-            s_new = semi_implicit_step(sw, s, dt_s, theta=theta)
-        reason = None
-        if not (np.all(np.isfinite(s_new.x)) and np.all(np.isfinite(s_new.q))
-                and np.all(np.isfinite(s_new.c)) and np.all(np.isfinite(s_new.r))):
-            reason = "non-finite state"
-        else:
-            strain, hinge = sw.strain_measures(s_new)
-            en = sw.energy(s_new)
-            if strain > max_strain:
-                reason = f"strain {strain:.3g} beyond bound {max_strain}"
-            elif hinge > max_hinge_rad:
-                reason = f"hinge angle deviation {hinge:.3g} rad beyond {max_hinge_rad}"
-            elif en > 10 * e_max:
-                reason = f"elastic energy grew from {e_max:.3g} to {en:.3g}"
-            else:
-                e_max = max(e_max, en)
+            try:
+                s_new = semi_implicit_step(sw, s, h, theta=theta)
+            except np.linalg.LinAlgError:
+                s_new = s.copy()
+                s_new.x = np.full_like(s.x, np.nan)
+        reason, en = check(s, s_new)
+        if adaptive and (reason is not None or not accuracy(s, s_new)):
+            if h > dt_min:
+                dt = max(0.5 * h, dt_min)
+                n_ok = 0
+                rejected += 1
+                continue
         if reason is not None:
             if scheme == "explicit":
                 sug = _round_down(0.5 * stable_explicit_dt(sw, s0))
                 hint = f"use dt <= {sug:.1e} s (or scheme='semi-implicit')"
             else:
-                sug = _round_down(dt_s / 4)
+                sug = _round_down(h / 4)
                 hint = f"use dt <= {sug:.1e} s"
             raise SimulationUnstable(
-                f"numerical instability with scheme {scheme!r}, dt = {dt_s:.3g} s at step {k} "
-                f"(t = {k * dt_s:.4g} s): {reason}; {hint}",
-                step=k, time_s=k * dt_s, suggested_dt=sug)
+                f"numerical instability with scheme {scheme!r}, dt = {h:.3g} s at step {k + 1} "
+                f"(t = {t + h:.4g} s): {reason}; {hint}",
+                step=k + 1, time_s=t + h, suggested_dt=sug)
+        e_max = max(e_max, en)
         s = s_new
-        if k % every == 0 or k == nsteps:
-            sample(k, s)
+        k += 1
+        t += h
+        if adaptive:
+            dt_hist.append(h)
+            n_ok += 1
+            if n_ok >= 5:
+                dt = min(1.25 * dt, dt_max)
+                n_ok = 0
+        if adaptive:
+            due = t >= next_out - eps_t or t >= duration_s - eps_t
+        else:
+            due = k % max(1, int(round(out_dt / dt_s))) == 0 or k == nsteps
+            t = k * dt_s
+            if k >= nsteps:
+                t = duration_s
+        if due:
+            sample(t, s)
+            while next_out <= t + eps_t:
+                next_out += out_dt
         if wall_limit_s is not None and time.perf_counter() - t0 > wall_limit_s:
             truncated = True
-            if k % every != 0:
-                sample(k, s)
+            if not due:
+                sample(t, s)
             break
     wall = time.perf_counter() - t0
     info: dict[str, Any] = {"steps": k, "wall_s": wall, "cost_per_step_s": wall / max(k, 1),
-                            "truncated": truncated}
+                            "truncated": truncated, "rejected": rejected}
+    if adaptive:
+        info["dt_history"] = np.asarray(dt_hist)
     if keep_states:
         info["states"] = states
     return pd.DataFrame(rows, columns=COLUMNS), s, info
@@ -281,6 +349,8 @@ def simulate_flexible(
     output_interval_s: float | None = None,
     theta: float = 1.0,
     max_strain: float = 0.1,
+    adaptive: bool = False,
+    dt_max_s: float | None = None,
     **params: Any,
 ) -> pd.DataFrame:
     """Simulate the flexible-flagellum swimmer and return the CONTRACT table.
@@ -306,6 +376,8 @@ def simulate_flexible(
         Sampling interval (default duration/100).
     theta, max_strain : float, optional
         See :func:`run`.
+    adaptive, dt_max_s : optional
+        Adaptive semi-implicit step (``dt_s`` initial, ``dt_max_s`` cap); see :func:`run`.
     **params
         Any further :class:`~bacttrack.sim.flexible.FlexibleParams` field (``eps_um``,
         ``n_hook``, ``axis0``, ``body_spacing_um``, …).
@@ -326,10 +398,11 @@ def simulate_flexible(
                        phase_deg=float(phase_deg), mu=mu, ds_um=float(ds_um), **params)
     dt = default_dt(scheme, mu, ds_um) if dt_s is None else float(dt_s)
     df, _, info = run(p, duration_s=duration_s, dt_s=dt, scheme=scheme,
-                      output_interval_s=output_interval_s, theta=theta, max_strain=max_strain)
+                      output_interval_s=output_interval_s, theta=theta, max_strain=max_strain,
+                      adaptive=adaptive, dt_max_s=dt_max_s)
     meta = asdict(p)
     meta.update({"duration_s": duration_s, "dt_s": dt, "scheme": scheme, "theta": theta,
-                 "flexible": True})
+                 "adaptive": adaptive, "dt_max_s": dt_max_s, "flexible": True})
     df.attrs["params"] = meta
     df.attrs["info"] = info
     return df
