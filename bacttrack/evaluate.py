@@ -161,8 +161,9 @@ def mode_scores(frames: pd.DataFrame, runs: pd.DataFrame, truth: pd.DataFrame,
     - ``paired_fraction``: in-focus matched cell-frames that have a bundle partner;
     - ``frame_accuracy``: per-frame mode equals the truth, over paired in-focus frames
       with a defined mode (not unknown);
-    - ``run_accuracy``: runs of >= ``min_run_frames`` whose label equals the truth
-      majority over their matched frames;
+    - ``run_accuracy``: runs of >= ``min_run_frames`` with a label (not ``unknown``: no
+      paired frame, no decision) whose label equals the truth majority over their matched
+      frames; ``unknown_runs`` is the fraction of such runs left undecided;
     - ``own_bundle``: paired frames carrying the cell's own bundle;
     - ``switch_recall``: true mode switches (inside one truth cell, both sides observed)
       with a detected run boundary of the matched cell within ±``tol_frames``;
@@ -188,10 +189,13 @@ def mode_scores(frames: pd.DataFrame, runs: pd.DataFrame, truth: pd.DataFrame,
         maj = rf.groupby("run_id")["truth_mode"].agg(lambda s: s.value_counts().index[0])
         r = runs.set_index("run_id").join(maj.rename("truth_major"), how="inner")
         r = r[r["n_frames"] >= min_run_frames]
-        out["run_accuracy"] = float((r["mode"] == r["truth_major"]).mean()) if len(r) else np.nan
-        out["n_runs_scored"] = len(r)
+        decided = r[r["mode"] != "unknown"]
+        out["run_accuracy"] = (float((decided["mode"] == decided["truth_major"]).mean())
+                               if len(decided) else np.nan)
+        out["n_runs_scored"] = len(decided)
+        out["unknown_runs"] = 1.0 - len(decided) / len(r) if len(r) else np.nan
     else:
-        out["run_accuracy"], out["n_runs_scored"] = np.nan, 0
+        out["run_accuracy"], out["n_runs_scored"], out["unknown_runs"] = np.nan, 0, np.nan
     run_len = truth.groupby("run_id").size()
     out.update(_switch_scores(mf, runs, tol_frames))
     long_runs = set(run_len[run_len >= resolvable_run_frames].index)

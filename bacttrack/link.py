@@ -7,6 +7,8 @@ range only has to cover the swimming speed relative to the flow.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pandas as pd
 import trackpy
@@ -37,15 +39,21 @@ def empty_tracks(detections: pd.DataFrame | None = None) -> pd.DataFrame:
                          for c in TRACK_COLUMNS + extra})
 
 
+# trackpy's linker keeps module-level state: two channels linked at once in threads gave
+# different tracks from run to run, so linking is serialised (it is ~5 % of the run time)
+_TRACKPY_LOCK = threading.Lock()
+
+
 def _link(df: pd.DataFrame, search_range: float, memory: int) -> pd.DataFrame:
     """trackpy.link on co-moving columns ``_x, _y``; adaptive search when too dense."""
     kw = dict(search_range=search_range, memory=memory, pos_columns=["_x", "_y"],
               t_column="frame")
-    try:
-        return trackpy.link(df, **kw)
-    except SubnetOversizeException:
-        return trackpy.link(df, adaptive_stop=ADAPTIVE_STOP_FRACTION * search_range,
-                            adaptive_step=ADAPTIVE_STEP, **kw)
+    with _TRACKPY_LOCK:
+        try:
+            return trackpy.link(df, **kw)
+        except SubnetOversizeException:
+            return trackpy.link(df, adaptive_stop=ADAPTIVE_STOP_FRACTION * search_range,
+                                adaptive_step=ADAPTIVE_STEP, **kw)
 
 
 def link_channel(detections: pd.DataFrame, *, params: LinkParams, fps: float,

@@ -161,9 +161,11 @@ class LinkParams(_Params):
     max_speed_um_s: float = 150.0
     # largest speed relative to the flow when linking in the co-moving frame (the drift
     # given, or measured by a wide first pass): swimming (<= ~40 µm/s) plus noise, and
-    # enough for a 3-frame gap (memory); a narrower range than max_speed prevents swaps
+    # enough for a one-frame gap; a narrower range than max_speed prevents swaps
     max_swim_speed_um_s: float = 110.0
-    memory_frames: int = 3
+    # frames a track may miss; longer memory let tracks resume on a jittery dim cell's
+    # detections and split the real recording's swimmer into two alternating tracks
+    memory_frames: int = 1
     min_track_frames: int = 5
     predictive: bool = True  # link in the co-moving frame when a drift velocity is given
 

@@ -107,3 +107,20 @@ def test_real_recording_one_track_per_channel():
         print(f"\nreal channel {ch}: track lengths {lengths.tolist()}")
         assert lengths.iloc[0] >= 25
         assert (lengths.iloc[1:] < 10).all()
+
+
+def test_linking_in_threads_is_deterministic():
+    """The pipeline links the two channels in parallel threads; trackpy keeps module-level
+    state, so without serialisation the tracks differed from run to run."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    rec = synth.draw_recording(n_cells=8, shape=(160, 160), n_frames=120, seed=2)
+    dets = [detect_channel(rec.stack[:, c], params=p, pixel_size_um=rec.pixel_size_um)
+            for c, p in ((0, DetectParams.red()), (1, DetectParams.green()))]
+    serial = [link_channel(d, params=LinkParams(), fps=rec.fps) for d in dets]
+    for _ in range(6):
+        with ThreadPoolExecutor(2) as pool:
+            futures = [pool.submit(link_channel, d, params=LinkParams(), fps=rec.fps)
+                       for d in dets]
+            for f, ref in zip(futures, serial, strict=True):
+                pd.testing.assert_frame_equal(f.result(), ref)
