@@ -98,6 +98,7 @@ def detect_and_link(
     fps: float,
     drift_um_s: tuple[float, float] | None = None,
     link: bool = True,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[pd.DataFrame, pd.DataFrame | None, dict[str, float]]:
     """Detect one channel and (unless ``link=False``) link it.
 
@@ -108,7 +109,7 @@ def detect_and_link(
 
     timer = Timer()
     det = timer("detect", detect_channel, frames_stack, params=detect_params,
-                pixel_size_um=pixel_size_um)
+                pixel_size_um=pixel_size_um, progress=progress)
     if not link:
         return det, None, timer.seconds
     trk = timer("link", link_channel, det, params=link_params, fps=fps, drift_um_s=drift_um_s)
@@ -133,7 +134,9 @@ def track_channels(recording: Any, params: PipelineParams, *,
     # scipy.ndimage and numpy release the GIL in the heavy loops, so threads overlap.
     with ThreadPoolExecutor(max_workers=len(jobs)) as pool:
         futures = {
-            ch: pool.submit(detect_and_link, stack, detect_params=dp, **kw)
+            ch: pool.submit(detect_and_link, stack, detect_params=dp,
+                            progress=None if progress is _silent else _every_tenth(ch, progress),
+                            **kw)
             for ch, (stack, dp) in jobs.items()
         }
         results = {ch: f.result() for ch, f in futures.items()}
@@ -141,6 +144,19 @@ def track_channels(recording: Any, params: PipelineParams, *,
     trks = {ch: r[1] for ch, r in results.items()}
     timings = {f"{stage}_{ch}": t for ch, r in results.items() for stage, t in r[2].items()}
     return dets, trks, timings
+
+
+def _every_tenth(channel: str, progress: Progress) -> Callable[[int, int], None]:
+    """A detect_channel progress callback that reports each further tenth of the frames."""
+    last = [0]
+
+    def report(done: int, total: int) -> None:
+        tenth = 10 * done // max(total, 1)
+        if tenth > last[0] and done < total:
+            last[0] = tenth
+            progress(f"{channel}: {done}/{total} frames detected")
+
+    return report
 
 
 def drift_from_calibration(path: str | os.PathLike, params: PipelineParams, *,
