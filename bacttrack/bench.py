@@ -124,7 +124,7 @@ def run_scene(scene: Scene, workdir: Path, *, accuracy: bool = True,
         red = detection_scores(result.tracks_red, truth, xy=("x_um", "y_um"))
         field = (scene.height * recording.pixel_size_um, scene.width * recording.pixel_size_um)
         green = detection_scores(result.tracks_green, truth, xy=("flag_x_um", "flag_y_um"),
-                                 field_um=field)
+                                 field_um=field, inset_um=1.5, isolation_um=4.0)
         modes = mode_scores(result.frames, result.runs, truth, truth_runs)
         out["accuracy"] = {
             "body_rmse_um": red["rmse_isolated_um"], "body_p95_um": red["p95_error_um"],

@@ -66,7 +66,8 @@ def match_positions(
 def detection_scores(found: pd.DataFrame, truth: pd.DataFrame, *, xy: tuple[str, str],
                      max_dist_um: float = 1.0, false_dist_um: float = 1.5,
                      field_um: tuple[float, float] | None = None,
-                     inset_um: float = 1.0) -> dict[str, float]:
+                     inset_um: float = 1.0,
+                     isolation_um: float | None = None) -> dict[str, float]:
     """Recall on visible in-focus truth, false-detection rate, RMSE on isolated cells.
 
     ``visible`` in the truth refers to the cell body; for another object (``xy`` the
@@ -88,13 +89,30 @@ def detection_scores(found: pd.DataFrame, truth: pd.DataFrame, *, xy: tuple[str,
     allm = match_positions(found, truth, max_dist_um=false_dist_um, found_id="_row",
                            truth_xy=xy)
     false_rate = 1.0 - len(allm) / max(len(found), 1)
-    iso = m.merge(good[["frame", "cell_id", "isolated"]], left_on=["frame", "truth"],
-                  right_on=["frame", "cell_id"])
+    iso_truth = good[["frame", "cell_id", "isolated"]]
+    if isolation_um is not None:
+        iso_truth = iso_truth.assign(isolated=iso_truth["isolated"].astype(bool)
+                                     & _alone(good, xy, isolation_um))
+    iso = m.merge(iso_truth, left_on=["frame", "truth"], right_on=["frame", "cell_id"])
     iso = iso[iso["isolated"].astype(bool)]
     rmse = float(np.sqrt(np.mean(iso["dist_um"] ** 2))) if len(iso) else np.nan
     p95 = float(np.percentile(m["dist_um"], 95)) if len(m) else np.nan
     return {"recall": recall, "false_rate": false_rate, "rmse_isolated_um": rmse,
             "p95_error_um": p95, "n_truth": len(good), "n_found": len(found)}
+
+
+def _alone(objs: pd.DataFrame, xy: tuple[str, str], radius_um: float) -> np.ndarray:
+    """True where no other object of the same frame lies within ``radius_um``."""
+    out = np.ones(len(objs), dtype=bool)
+    pos = objs[list(xy)].to_numpy(float)
+    frames = objs["frame"].to_numpy()
+    for f in np.unique(frames):
+        idx = np.flatnonzero(frames == f)
+        if len(idx) < 2:
+            continue
+        pairs = cKDTree(pos[idx]).query_pairs(radius_um, output_type="ndarray")
+        out[idx[np.unique(pairs)]] = False
+    return out
 
 
 def identity_switches(tracks: pd.DataFrame, truth: pd.DataFrame, *,
