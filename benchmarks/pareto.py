@@ -85,7 +85,8 @@ def main() -> None:
                 best = min(best, time.perf_counter() - t0)
             body = detection_scores(res.tracks_red, rec.frames, xy=("x_um", "y_um"))
             green = detection_scores(res.tracks_green, rec.frames,
-                                     xy=("flag_x_um", "flag_y_um"), field_um=field, inset_um=1.5, isolation_um=4.0)
+                                     xy=("flag_x_um", "flag_y_um"), field_um=field,
+                                     inset_um=1.5, isolation_um=4.0)
             m = mode_scores(res.frames, res.runs, rec.frames, rec.runs)
             rows.append({"variant": name, "time_s": best, "fps": args.frames / best,
                          "body_rmse_um": body["rmse_isolated_um"],
