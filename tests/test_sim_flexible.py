@@ -125,3 +125,25 @@ def test_sweep_table_and_map(tmp_path):
                   duration_s=1e-4, dt_s=2e-5, **TINY)
     assert len(table) == 2 and set(table["mode"]) <= {"pull", "wrapped"}
     assert png.stat().st_size > 1000 and (tmp_path / "modes.csv").exists()
+
+
+def test_detect_mode_bent_hook_is_not_wrapped():
+    # hook bent by ~90 deg: centroid beside the flagellated pole, far from the centre
+    assert detect_mode(2.1, -1.1, -4.0) == "pull"
+    # folded back along the body past its mid-plane
+    assert detect_mode(1.3, 0.2, -4.0) == "wrapped"
+
+
+def test_adaptive_step_grows_and_matches_fixed_step():
+    p = _tiny()
+    df_f, s_f, _ = run(p, duration_s=1.2e-3, dt_s=2e-5, output_interval_s=3e-4)
+    df_a, s_a, info = run(p, duration_s=1.2e-3, dt_s=2e-5, output_interval_s=3e-4,
+                          adaptive=True, dt_max_s=1e-4)
+    assert info["steps"] < 40  # fewer than the 60 fixed steps
+    assert info["dt_history"].max() > 2e-5
+    assert np.isclose(info["dt_history"].sum(), 1.2e-3)
+    assert np.allclose(df_a["time_s"], df_f["time_s"])
+    disp = np.linalg.norm(s_f.x - FlexibleSwimmer(p).initial_state().x)
+    assert np.linalg.norm(s_a.x - s_f.x) < 0.2 * disp  # first order, steps up to 5x
+    with pytest.raises(ValueError):
+        run(p, duration_s=1e-4, dt_s=1e-5, scheme="explicit", adaptive=True)

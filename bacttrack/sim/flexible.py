@@ -28,6 +28,12 @@ Model (supplementary "Mathematical framework" of the paper, with the changes sta
   one symmetric linear map q̇ = 𝓜(q) Φ(q) + v∞(q) from the generalised forces Φ to the
   generalised velocities (:meth:`FlexibleSwimmer.mobility`).
 
+Viscosity scaling.  Every force (elastic, motor, repulsion) is independent of μ and every
+velocity of 𝓜Φ is ∝ 1/μ, so a run at (μ, γ, t) is exactly a water run at
+(μ_w, γμ/μ_w, tμ_w/μ): the paper's μ = 1e-4 g/(µm·s) with γ = 50 1/s is water with
+γ = 5000 1/s, 100 times slower.  Only the product γμ/τ sets the relative strength of the
+shear.
+
 Units: µm, s, g; force nN; torque nN·µm (1 nN·nm = 1e-3).
 """
 

@@ -134,7 +134,7 @@ def run(
     wall_limit_s: float | None = None,
     adaptive: bool = False,
     dt_max_s: float | None = None,
-    max_rot_rad: float = 0.1,
+    max_rot_rad: float = 0.2,
     max_disp_frac: float = 0.25,
 ) -> tuple[pd.DataFrame, SwimmerState, dict[str, Any]]:
     """Integrate the flexible swimmer.
@@ -163,7 +163,7 @@ def run(
         Semi-implicit scheme only: adaptive step.  ``dt_s`` is the initial step; a step
         is rejected and retried at half the step when the instability detector fires or
         when it moves a node by more than ``max_disp_frac``·Δs or turns a triad (or the
-        body) by more than ``max_rot_rad``; after 5 accepted steps in a row the step grows
+        body) by more than ``max_rot_rad``; after 3 accepted steps in a row the step grows
         by 1.25 up to ``dt_max_s`` (default 10·``dt_s``).  ``info["dt_history"]`` holds
         the accepted steps.
     max_rot_rad, max_disp_frac : float, optional
@@ -294,7 +294,7 @@ def run(
         if adaptive:
             dt_hist.append(h)
             n_ok += 1
-            if n_ok >= 5:
+            if n_ok >= 3:
                 dt = min(1.25 * dt, dt_max)
                 n_ok = 0
         if adaptive:

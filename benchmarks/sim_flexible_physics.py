@@ -1,0 +1,202 @@
+"""Physics must-shows of the flexible-flagellum simulator (pull -> wrapped, Figure 6).
+
+Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/sim_flexible_physics.py [part ...]``
+with parts ``wrap pull critical critical_coarse paper converge cost`` (default: all;
+~1 h on 2 cores).
+Every part prints a table; the ``critical*`` parts also write
+``$SIM_FLEXIBLE_OUT/sim_flexible_map_ds*.csv`` and ``.png`` (Figure-6D-style maps;
+default folder /tmp/sim_flexible).
+
+Settings (stated, not hidden): water μ = 1e-6 g/(µm·s) (the viscosity decided in part 1),
+Δs = 0.05 µm (101 nodes, hook = 2 hinges) or 0.1 µm (51 nodes, hook = 1 hinge), the hook
+always carrying the paper's bending compliance L_h/a_hook; body spacing 0.2 µm (170 body
+points, mobility formulation); semi-implicit θ = 1 with Δt fixed (1e-5 or 2e-5 s) or
+adaptive (start 1e-5 s, cap 1e-4 s, node displacement ≤ Δs/4 and rotation ≤ 0.2 rad per
+step).  Outcome: ``final`` mode at the end, ``t_wrap`` = first of 3 consecutive wrapped
+samples (0.5 ms apart).
+
+Scaling used in the discussion: all forces (elastic, motor, repulsion) are independent of
+μ and every velocity is ∝ 1/μ, so a run at viscosity μ and shear γ equals a water run with
+shear γμ/μ_water and time t·μ_water/μ.  The paper's μ = 1e-4 with γ = 50 1/s is water
+with γ = 5000 1/s; ``paper`` shows what that does.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bacttrack.sim.flexible import FlexibleParams, FlexibleSwimmer
+from bacttrack.sim.steppers import (
+    critical_torque,
+    explicit_step,
+    mode_summary,
+    run,
+    sweep,
+)
+
+OUT = Path(os.environ.get("SIM_FLEXIBLE_OUT", "/tmp/sim_flexible"))
+WATER = 1e-6
+DT = 2e-5
+
+
+def wrap_time(df, hold: int = 3) -> float:
+    """First time after which ``hold`` consecutive samples are wrapped (nan if none)."""
+    w = (df["mode"] == "wrapped").to_numpy()
+    for i in range(len(w) - hold + 1):
+        if w[i:i + hold].all():
+            return float(df["time_s"].iloc[i])
+    return float("nan")
+
+
+def one(label: str, *, duration: float, dt: float = DT, adaptive: bool = False,
+        dt_max: float | None = None, out: float = 5e-4, **kw) -> dict:
+    p = FlexibleParams(**{"mu": WATER, **kw})
+    df, s, info = run(p, duration_s=duration, dt_s=dt, output_interval_s=out,
+                      adaptive=adaptive, dt_max_s=dt_max)
+    sw = FlexibleSwimmer(p)
+    ob = sw.observables(s)
+    tw = wrap_time(df)
+    row = {"label": label, "tau": p.torque_nnm, "gamma": p.shear_per_s, "phase": p.phase_deg,
+           "mu": p.mu, "ds": p.ds_um, "dt": dt, "adaptive": adaptive, "T": duration,
+           "final_mode": df["mode"].iloc[-1], "t_wrap": tw,
+           "min_plen": float(df["p_len_um"].min()), "final_plen": ob["p_len_um"],
+           "final_proj": ob["proj_um"], "motor_hz": float(df["motor_rate_hz"].iloc[-5:].mean()),
+           "body_disp": float(np.linalg.norm(s.c - np.asarray(p.center0))),
+           "steps": info["steps"], "rejected": info["rejected"], "wall_s": info["wall_s"]}
+    return row
+
+
+HDR = (f"{'label':>14} {'tau':>5} {'gam':>5} {'ph':>4} {'mu':>7} {'ds':>6} {'dt':>8} {'T_s':>6} "
+       f"{'final':>8} {'t_wrap':>8} {'minPlen':>7} {'Plen':>6} {'proj':>6} {'motHz':>7} "
+       f"{'disp':>6} {'steps':>6} {'rej':>4} {'wall_s':>7}")
+
+
+def show(r: dict) -> None:
+    dt = "adapt" if r["adaptive"] else f"{r['dt']:.1e}"
+    print(f"{r['label']:>14} {r['tau']:5.1f} {r['gamma']:5.0f} {r['phase']:4.0f} {r['mu']:7.0e} "
+          f"{r['ds']:6.3f} {dt:>8} {r['T']:6.3f} {r['final_mode']:>8} {r['t_wrap']:8.4f} "
+          f"{r['min_plen']:7.2f} {r['final_plen']:6.2f} {r['final_proj']:6.2f} "
+          f"{r['motor_hz']:7.1f} {r['body_disp']:6.2f} {r['steps']:6d} {r['rejected']:4d} "
+          f"{r['wall_s']:7.1f}", flush=True)
+
+
+def _pool(jobs):
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=2) as ex:
+        futs = [ex.submit(_job, j) for j in jobs]
+        return [f.result() for f in futs]
+
+
+def _job(j):
+    label, kw = j
+    return one(label, **kw)
+
+
+def part_wrap(duration: float = 0.1) -> None:
+    print(f"# wrap: pull -> wrapped in water, {duration} s, adaptive dt (1e-5 start, cap 1e-4)")
+    print(HDR)
+    jobs = [("wrap ds0.05", dict(torque_nnm=-4.0, shear_per_s=50.0, ds_um=0.05, dt=1e-5,
+                                 duration=duration, adaptive=True, dt_max=1e-4)),
+            ("wrap ds0.1", dict(torque_nnm=-6.0, shear_per_s=50.0, duration=duration,
+                                adaptive=True, dt_max=1e-4))]
+    for r in _pool(jobs):
+        show(r)
+
+
+def part_pull(duration: float = 0.1) -> None:
+    print(f"# pull: |tau| = 2 in water, ds 0.05 and 0.1, {duration} s, adaptive dt")
+    print(HDR)
+    jobs = [(f"pull g={g:g}", dict(torque_nnm=-2.0, shear_per_s=g, ds_um=ds, dt=dt,
+                                   duration=duration, adaptive=True, dt_max=1e-4))
+            for ds, dt in ((0.05, 1e-5), (0.1, DT)) for g in (0.0, 50.0)]
+    for r in _pool(jobs):
+        show(r)
+
+
+def _critical(ds, torques, duration, **kw) -> None:
+    print(f"# critical |tau|: water, ds {ds}, sweep(workers=2), {duration} s, {kw}, phase 0")
+    t0 = time.perf_counter()
+    OUT.mkdir(parents=True, exist_ok=True)
+    tag = f"sim_flexible_map_ds{ds:g}"
+    tab = sweep({"torque_nnm": list(torques), "shear_per_s": [0.0, 20.0, 50.0],
+                 "phase_deg": [0.0]}, workers=2, out_csv=OUT / f"{tag}.csv",
+                out_png=OUT / f"{tag}.png", duration_s=duration, ds_um=ds,
+                output_interval_s=5e-4, **kw)
+    report_critical(tab)
+    print(f"# sweep wall {time.perf_counter() - t0:.0f} s")
+
+
+def part_critical(duration: float = 0.02) -> None:
+    """Resolved sweep: ds 0.0714 (hook 2 hinges), adaptive dt."""
+    _critical(0.0714, (-2.0, -2.5, -3.0, -3.5, -4.0), duration, dt_s=1e-5, adaptive=True,
+              dt_max_s=1e-4)
+
+
+def part_critical_coarse(duration: float = 0.02) -> None:
+    """Coarse sweep: ds 0.1 (hook 1 hinge, not converged), fixed dt 2e-5."""
+    _critical(0.1, (-2.0, -3.0, -4.0, -4.5, -5.0, -6.0), duration, dt_s=DT)
+
+
+def report_critical(tab) -> None:
+    cols = ["torque_nnm", "shear_per_s", "mode", "p_len_um", "wrapped_fraction",
+            "first_wrapped_s", "error"]
+    print(tab[cols].to_string(index=False))
+    print(mode_summary(tab).pivot(index="abs_torque", columns="shear_per_s",
+                                  values="outcome").to_string())
+    print(critical_torque(tab).to_string(index=False))
+
+
+def part_paper(duration: float = 0.8) -> None:
+    print(f"# paper viscosity mu = 1e-4 (= water with 100x shear, 100x slower), {duration} s, "
+          "dt 2e-3")
+    print(HDR)
+    jobs = [(f"mu1e-4 t{t:g} g{g:g}", dict(torque_nnm=t, shear_per_s=g, mu=1e-4,
+                                             duration=duration, dt=2e-3, out=0.02))
+            for t, g in ((-2.0, 0.0), (-2.0, 50.0), (-4.0, 0.0), (-4.0, 50.0))]
+    for r in _pool(jobs):
+        show(r)
+
+
+def part_converge(duration: float = 0.02) -> None:
+    print(f"# convergence of the outcome: tau=-4, gamma=50, water, {duration} s")
+    print(HDR)
+    jobs = []
+    for ds in (0.1, 0.0714, 0.05):
+        jobs.append(("conv fixed", dict(torque_nnm=-4.0, shear_per_s=50.0, ds_um=ds, dt=1e-5,
+                                        duration=duration)))
+        jobs.append(("conv adapt", dict(torque_nnm=-4.0, shear_per_s=50.0, ds_um=ds, dt=1e-5,
+                                        duration=duration, adaptive=True, dt_max=1e-4)))
+    jobs.append(("conv adapt", dict(torque_nnm=-4.0, shear_per_s=50.0, ds_um=0.04, dt=1e-5,
+                                    duration=duration, adaptive=True, dt_max=1e-4)))
+    for r in _pool(jobs):
+        show(r)
+
+
+def part_cost(n: int = 20) -> None:
+    print("# cost of one explicit (paper) step and extrapolation to the paper's 5e6 steps")
+    for ds, sp in ((0.1, 0.2), (0.0303, 0.2), (0.0303, 0.1)):
+        p = FlexibleParams(torque_nnm=-4.0, shear_per_s=50.0, ds_um=ds, body_spacing_um=sp)
+        sw = FlexibleSwimmer(p)
+        s = sw.initial_state()
+        explicit_step(sw, s, 1e-9)
+        t0 = time.perf_counter()
+        for _ in range(n):
+            s = explicit_step(sw, s, 2e-9)
+        c = (time.perf_counter() - t0) / n
+        print(f"ds={ds:.4f} nodes={sw.n} body_pts={sw.zb.shape[0]}: {c * 1e3:.1f} ms/step; "
+              f"5e6 steps (0.1 s at dt 2e-8) = {c * 5e6 / 3600:.1f} h")
+
+
+PARTS = {"wrap": part_wrap, "pull": part_pull, "critical": part_critical,
+         "critical_coarse": part_critical_coarse,
+         "paper": part_paper, "converge": part_converge, "cost": part_cost}
+
+if __name__ == "__main__":
+    for name in sys.argv[1:] or list(PARTS):
+        PARTS[name]()
