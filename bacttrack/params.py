@@ -321,11 +321,9 @@ class PipelineParams(_Params):
             if not isinstance(value, dict):
                 raise ParameterError(f"[{key}] must be a table of keys, got {value!r}")
             base = getattr(defaults, key)
-            merged = {**base.to_dict(), **value}
-            sub = type(base)
-            # unknown keys are checked against the user's keys, not the merged defaults
-            sub.from_dict(value, where=where) if value else None
-            kwargs[key] = sub.from_dict(merged, where=where)
+            # the user's keys over this section's defaults (body and bundle differ);
+            # from_dict rejects any key the section does not have
+            kwargs[key] = type(base).from_dict({**base.to_dict(), **value}, where=where)
         return cls(**kwargs)
 
     def merged(self, overrides: dict[str, Any]) -> PipelineParams:

@@ -40,6 +40,7 @@ import numpy as np
 import pandas as pd
 
 from ._io import write_csv
+from .angles import is_aligned
 from .errors import InputError
 from .params import StatsParams
 
@@ -197,12 +198,6 @@ def wrap_deg(angle: np.ndarray) -> np.ndarray:
     """Wrap angles (degrees) into (−180, 180]."""
     a = np.mod(np.asarray(angle, dtype=np.float64) + 180.0, 360.0) - 180.0
     return np.where(a == -180.0, 180.0, a)
-
-
-def is_aligned(angle_deg: np.ndarray, half_width_deg: float = 45.0) -> np.ndarray:
-    """True where |angle| < half width or |angle| > 180 − half width (with/against flow)."""
-    a = np.abs(wrap_deg(angle_deg))
-    return (a < half_width_deg) | (a > 180.0 - half_width_deg)
 
 
 def hist_edges(bin_width_deg: float) -> np.ndarray:
