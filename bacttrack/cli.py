@@ -170,6 +170,16 @@ def quiet_option(func: Callable) -> Callable:
     return click.option("--quiet", "-q", is_flag=True, help="No progress on stderr.")(func)
 
 
+def stack_to_folder(func: Callable) -> Callable:
+    """STACK + reading/config options + ``--out DIR`` + ``--quiet``, params built."""
+    func = with_params(func)
+    func = quiet_option(func)
+    func = click.option("--out", "out_dir", required=True,
+                        type=click.Path(file_okay=False), help="Output folder.")(func)
+    func = config_options(func)
+    return input_options(func)
+
+
 def build_params(config: str | None, overrides: dict[str, dict[str, Any]],
                  stack_flags: dict[str, Any] | None = None) -> PipelineParams:
     """Defaults ← config file ← --set ← dedicated flags."""
@@ -291,33 +301,21 @@ def _channel_tables(stack, red, green, params, out_dir, quiet, *, link: bool) ->
 
 
 @main.command()
-@input_options
-@config_options
-@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
-@quiet_option
-@with_params
+@stack_to_folder
 def detect(stack, red, green, params, out_dir, quiet):
     """Per-channel detections: detections_red.csv, detections_green.csv."""
     _channel_tables(stack, red, green, params, out_dir, quiet, link=False)
 
 
 @main.command()
-@input_options
-@config_options
-@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
-@quiet_option
-@with_params
+@stack_to_folder
 def track(stack, red, green, params, out_dir, quiet):
     """Per-channel linked tracks: tracks_red.csv, tracks_green.csv, summary.json."""
     _channel_tables(stack, red, green, params, out_dir, quiet, link=True)
 
 
 @main.command()
-@input_options
-@config_options
-@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
-@quiet_option
-@with_params
+@stack_to_folder
 def split(stack, red, green, params, out_dir, quiet):
     """The two channels as separate stacks: DIR/red.tif, DIR/green.tif."""
     from .stack import write_split
