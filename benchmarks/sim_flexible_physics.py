@@ -1,8 +1,9 @@
 """Physics must-shows of the flexible-flagellum simulator (pull -> wrapped, Figure 6).
 
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/sim_flexible_physics.py [part ...]``
-with parts ``wrap pull critical critical_coarse paper converge cost`` (default: all;
-~1 h on 2 cores).
+with parts ``wrap pull critical critical_coarse paper converge cost`` (water) and
+``fig6 fig6_converge`` (the paper's table viscosity μ = 1e-4, where the Figure-6 result
+lives; see below).  Default: all (~2 h on 2 cores).
 Every part prints a table; the ``critical*`` parts also write
 ``$SIM_FLEXIBLE_OUT/sim_flexible_map_ds*.csv`` and ``.png`` (Figure-6D-style maps;
 default folder /tmp/sim_flexible).
@@ -34,6 +35,7 @@ from bacttrack.sim.flexible import FlexibleParams, FlexibleSwimmer
 from bacttrack.sim.steppers import (
     critical_torque,
     explicit_step,
+    final_mode,
     mode_summary,
     run,
     sweep,
@@ -54,16 +56,19 @@ def wrap_time(df, hold: int = 3) -> float:
 
 
 def one(label: str, *, duration: float, dt: float = DT, adaptive: bool = False,
-        dt_max: float | None = None, out: float = 5e-4, **kw) -> dict:
+        dt_max: float | None = None, out: float = 5e-4, tol: float = 1.0, **kw) -> dict:
     p = FlexibleParams(**{"mu": WATER, **kw})
     df, s, info = run(p, duration_s=duration, dt_s=dt, output_interval_s=out,
-                      adaptive=adaptive, dt_max_s=dt_max)
+                      adaptive=adaptive, dt_max_s=dt_max, max_rot_rad=0.2 * tol,
+                      max_disp_frac=0.25 * tol)
     sw = FlexibleSwimmer(p)
     ob = sw.observables(s)
     tw = wrap_time(df)
     row = {"label": label, "tau": p.torque_nnm, "gamma": p.shear_per_s, "phase": p.phase_deg,
            "mu": p.mu, "ds": p.ds_um, "dt": dt, "adaptive": adaptive, "T": duration,
-           "final_mode": df["mode"].iloc[-1], "t_wrap": tw,
+           "final_mode": final_mode(df), "t_wrap": tw,
+           "winding": float(df["winding_turns"].iloc[-1]),
+           "traj": df[["x_um", "y_um", "z_um"]].to_numpy(),
            "min_plen": float(df["p_len_um"].min()), "final_plen": ob["p_len_um"],
            "final_proj": ob["proj_um"], "motor_hz": float(df["motor_rate_hz"].iloc[-5:].mean()),
            "body_disp": float(np.linalg.norm(s.c - np.asarray(p.center0))),
@@ -163,6 +168,60 @@ def part_paper(duration: float = 0.8) -> None:
         show(r)
 
 
+PAPER_MU = 1e-4
+
+
+def part_fig6(duration: float = 0.8) -> None:
+    """Figure 6D at the paper's table viscosity: |τ| 2-5, γ 0/20/50, 4 phases, 0.8 s
+    (the paper's run length), Δs 0.0714, adaptive semi-implicit step."""
+    print(f"# fig6: mu = {PAPER_MU:g}, {duration} s, ds 0.0714, adaptive, phases 0/90/180/270")
+    t0 = time.perf_counter()
+    OUT.mkdir(parents=True, exist_ok=True)
+    tab = sweep({"torque_nnm": [-2.0, -3.0, -3.5, -4.0, -5.0],
+                 "shear_per_s": [0.0, 20.0, 50.0], "phase_deg": [0.0, 90.0, 180.0, 270.0]},
+                workers=2, out_csv=OUT / "sim_flexible_fig6.csv",
+                out_png=OUT / "sim_flexible_fig6.png", duration_s=duration, mu=PAPER_MU,
+                output_interval_s=duration / 80)
+    report_critical(tab)
+    print(f"# sweep wall {time.perf_counter() - t0:.0f} s")
+
+
+def part_fig6_converge(duration: float = 0.8) -> None:
+    """Outcome and body trajectory against Δs and the adaptive step's tolerances, at the
+    paper's viscosity, for a wrapping (τ −4, γ 0) and a pull (τ −2, γ 50) case."""
+    print(f"# fig6_converge: mu = {PAPER_MU:g}, {duration} s")
+    print(HDR)
+    jobs = []
+    for t, g in ((-4.0, 0.0), (-2.0, 50.0)):
+        for ds in (0.1, 0.0714, 0.05):
+            jobs.append((f"ds{ds:g}", dict(torque_nnm=t, shear_per_s=g, ds_um=ds, mu=PAPER_MU,
+                                           dt=1e-3, adaptive=True, dt_max=1e-2,
+                                           duration=duration, out=duration / 80)))
+        jobs.append(("tol/2", dict(torque_nnm=t, shear_per_s=g, mu=PAPER_MU, dt=1e-3,
+                                   adaptive=True, dt_max=1e-2, duration=duration,
+                                   out=duration / 80, tol=0.5)))
+    rows = _pool(jobs)
+    for r in rows:
+        show(r)
+    # body trajectory against the finest spacing (same sample times)
+    for t, g in ((-4.0, 0.0), (-2.0, 50.0)):
+        grp = [r for r in rows if r["tau"] == t and r["gamma"] == g]
+        ref = next(r for r in grp if r["label"] == "ds0.05")
+        span = float(np.linalg.norm(ref["traj"] - ref["traj"][0], axis=1).max())
+        for r in grp:
+            dev = float(np.linalg.norm(r["traj"] - ref["traj"], axis=1).max())
+            print(f"tau {t:4.1f} gamma {g:4.0f} {r['label']:>7}: final {r['final_mode']:>7} "
+                  f"t_wrap {r['t_wrap']:.3f} s, winding {r['winding']:.2f}, body path "
+                  f"deviation from ds 0.05 {dev:.3f} um ({100 * dev / span:.1f} % of the "
+                  f"{span:.2f} um excursion)")
+        base = next(r for r in grp if r["label"] == "ds0.0714")
+        half = next(r for r in grp if r["label"] == "tol/2")
+        dev = float(np.linalg.norm(half["traj"] - base["traj"], axis=1).max())
+        print(f"tau {t:4.1f} gamma {g:4.0f}   step: halving the adaptive tolerances moves the "
+              f"body path by {dev:.3f} um ({100 * dev / span:.1f} %); steps "
+              f"{base['steps']} -> {half['steps']}")
+
+
 def part_converge(duration: float = 0.02) -> None:
     print(f"# convergence of the outcome: tau=-4, gamma=50, water, {duration} s")
     print(HDR)
@@ -193,7 +252,8 @@ def part_cost(n: int = 20) -> None:
               f"5e6 steps (0.1 s at dt 2e-8) = {c * 5e6 / 3600:.1f} h")
 
 
-PARTS = {"wrap": part_wrap, "pull": part_pull, "critical": part_critical,
+PARTS = {"fig6": part_fig6, "fig6_converge": part_fig6_converge,
+         "wrap": part_wrap, "pull": part_pull, "critical": part_critical,
          "critical_coarse": part_critical_coarse,
          "paper": part_paper, "converge": part_converge, "cost": part_cost}
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bacttrack.sim.flexible import FlexibleParams, FlexibleSwimmer, detect_mode
+from bacttrack.sim.flexible import FlexibleParams, FlexibleSwimmer, SwimmerState, detect_mode
 from bacttrack.sim.steppers import (
     COLUMNS,
     SimulationUnstable,
@@ -127,6 +127,55 @@ def test_sweep_table_and_map(tmp_path):
     assert png.stat().st_size > 1000 and (tmp_path / "modes.csv").exists()
 
 
+def _filament_state(sw, pb):
+    """State with the filament past the hook at body-frame points ``pb`` (body as built)."""
+    s = sw.initial_state()
+    nh = sw.p.n_hook
+    x = s.x.copy()
+    x[nh:] = s.c + pb[: sw.n - nh] @ s.r.T
+    return SwimmerState(x=x, q=s.q, c=s.c, r=s.r)
+
+
+def test_winding_tells_coiled_from_folded_filament():
+    sw = FlexibleSwimmer(FlexibleParams(torque_nnm=-4.0))
+    m = sw.n - sw.p.n_hook
+    a = np.linspace(-1.0, 1.0, m)
+    # coiled around the body axis: 1.2 turns of radius 0.7 µm
+    ph = 2 * np.pi * 1.2 * np.linspace(0, 1, m)
+    coil = np.column_stack([a, 0.7 * np.cos(ph), 0.7 * np.sin(ph)])
+    # folded beside the body: 2 turns of a 0.35 µm helix whose axis runs 0.85 µm off the body axis
+    ph2 = 2 * np.pi * 2.0 * np.linspace(0, 1, m)
+    fold = np.column_stack([a, 0.85 + 0.35 * np.cos(ph2), 0.35 * np.sin(ph2)])
+    s_coil = _filament_state(sw, coil)
+    s_fold = _filament_state(sw, fold)
+    turns_c, along_c = sw.winding(s_coil)
+    turns_f, along_f = sw.winding(s_fold)
+    assert abs(turns_c - 1.2) < 0.05 and along_c == 1.0
+    assert turns_f < 0.2 and along_f == 1.0
+    ob_c, ob_f = sw.observables(s_coil), sw.observables(s_fold)
+    # both bring the bundle centroid within the experimental 1.1 µm ...
+    assert ob_c["p_len_um"] < 1.1 and ob_f["p_len_um"] < 1.1
+    assert detect_mode(ob_f["p_len_um"], ob_f["proj_um"], -4.0) == "wrapped"
+    # ... but only the coil is wrapped once the winding is known
+    kw_c = dict(winding_turns=turns_c, alongside_frac=along_c)
+    kw_f = dict(winding_turns=turns_f, alongside_frac=along_f)
+    assert detect_mode(ob_c["p_len_um"], ob_c["proj_um"], -4.0, **kw_c) == "wrapped"
+    assert detect_mode(ob_f["p_len_um"], ob_f["proj_um"], -4.0, **kw_f) == "pull"
+    # the stress-free pull configuration is far from wrapped
+    turns0, along0 = sw.winding(sw.initial_state())
+    assert detect_mode(2.8, -2.5, -4.0, winding_turns=turns0, alongside_frac=along0) == "pull"
+
+
+def test_final_mode_uses_the_tail_majority():
+    import pandas as pd
+
+    from bacttrack.sim.steppers import final_mode
+
+    modes = ["pull"] * 60 + ["wrapped"] * 39 + ["pull"]
+    assert final_mode(pd.DataFrame({"mode": modes})) == "wrapped"
+    assert final_mode(pd.DataFrame({"mode": ["wrapped"] * 90 + ["pull"] * 10})) == "pull"
+
+
 def test_detect_mode_bent_hook_is_not_wrapped():
     # hook bent by ~90 deg: centroid beside the flagellated pole, far from the centre
     assert detect_mode(2.1, -1.1, -4.0) == "pull"
@@ -147,3 +196,15 @@ def test_adaptive_step_grows_and_matches_fixed_step():
     assert np.linalg.norm(s_a.x - s_f.x) < 0.2 * disp  # first order, steps up to 5x
     with pytest.raises(ValueError):
         run(p, duration_s=1e-4, dt_s=1e-5, scheme="explicit", adaptive=True)
+
+
+def test_viscosity_scaling_is_exact():
+    # forces do not depend on mu and velocities scale as 1/mu: (mu, gamma, t) behaves as
+    # (10 mu, gamma / 10, 10 t) -- the reason the paper's mu = 1e-4 is water at 100x shear
+    a = run(_tiny(mu=1e-6, shear_per_s=40.0), duration_s=4e-4, dt_s=2e-5)[1]
+    b = run(_tiny(mu=1e-5, shear_per_s=4.0), duration_s=4e-3, dt_s=2e-4)[1]
+    # equal up to the round-off of the finite-difference Hessian
+    assert np.abs(a.x - b.x).max() < 1e-6
+    assert np.abs(a.c - b.c).max() < 1e-6
+    c = run(_tiny(mu=1e-5, shear_per_s=40.0), duration_s=4e-3, dt_s=2e-4)[1]
+    assert np.abs(a.c - c.c).max() > 1e-4  # the same shear at 10x viscosity is not equivalent

@@ -123,7 +123,7 @@ def run_rigid(
 
 
 def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
-               out: Path) -> None:
+               ds_um: float, out_dt: float, out: Path) -> None:
     """``--flexible --sweep``: a grid of flexible runs, final modes table and map."""
     from .steppers import parse_grid, sweep
 
@@ -134,7 +134,8 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
     if workers < 1:
         raise click.BadParameter("must be >= 1", param_hint="--workers")
     table = sweep(grid, workers=workers, out_csv=out, out_png=out.with_suffix(".png"),
-                  duration_s=duration, mu=viscosity)
+                  duration_s=duration, mu=viscosity, ds_um=ds_um,
+                  output_interval_s=min(out_dt, duration / 20))
     click.echo(f"wrote {out} ({len(table)} grid points) and {out.with_suffix('.png')}",
                err=True)
 
@@ -161,6 +162,8 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
 @click.option("--dt", type=float, default=None,
               help="Fixed RK4 step (s); default adaptive Dormand–Prince.")
 @click.option("--flexible", is_flag=True, help="Kirchhoff-rod flagellum (part 2).")
+@click.option("--ds", "ds_um", type=float, default=0.0714, show_default=True, metavar="UM",
+              help="With --flexible: rod spacing Δs in µm (the paper's 0.0303 is ~20x dearer).")
 @click.option("--sweep", "sweep_spec", default=None, metavar="GRID",
               help="With --flexible: a grid such as 'torque=-2,-3,-4;shear=0,20,50;phase=0' "
               "run in parallel; writes the table of final modes to --out and a map PNG.")
@@ -171,7 +174,7 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
 @click.option("--out", "out", type=click.Path(dir_okay=False), required=True,
               help="Output CSV (a FILE.json sidecar records every parameter).")
 def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, fps, dt,
-             flexible, sweep_spec, workers, as_frames, out) -> None:
+             flexible, ds_um, sweep_spec, workers, as_frames, out) -> None:
     """Simulate a P. putida model swimmer (regularized Stokeslets) in shear flow."""
     from bacttrack._io import write_csv, write_json  # local: keeps the module import light
 
@@ -179,12 +182,15 @@ def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, f
     _check_params(mode, tau, shear, duration, viscosity, phases, fps, spacing)
     if dt is not None and not (np.isfinite(dt) and dt > 0):
         raise click.BadParameter("must be positive", param_hint="--dt")
+    if not (np.isfinite(ds_um) and 0.02 <= ds_um <= 0.25):
+        raise click.BadParameter(f"must be between 0.02 and 0.25 µm, got {ds_um:g}",
+                                 param_hint="--ds")
     phase_list = [phase] if phases is None else list(phase + 360.0 * np.arange(phases) / phases)
     if sweep_spec is not None:
         if not flexible:
             raise click.UsageError("--sweep needs --flexible")
         _run_sweep(sweep_spec, workers=workers, duration=duration, viscosity=viscosity,
-                   out=Path(out))
+                   ds_um=ds_um, out_dt=1.0 / fps, out=Path(out))
         return
     if flexible:
         try:
@@ -197,7 +203,8 @@ def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, f
         for ph in phase_list:
             try:
                 tb = sim_flex(torque_nnm=tau, shear_per_s=shear, phase_deg=float(ph),
-                              duration_s=duration, mu=viscosity, output_interval_s=1.0 / fps)
+                              duration_s=duration, mu=viscosity, ds_um=ds_um,
+                              output_interval_s=1.0 / fps)
             except unstable as exc:
                 raise click.ClickException(f"simulation failed: {exc}") from exc
             if phases is not None:
@@ -205,7 +212,10 @@ def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, f
             tables.append(tb)
         table = pd.concat(tables, ignore_index=True)
         info = {"model": "flexible", "mode": mode, "torque_nnm": tau, "shear_per_s": shear,
-                "phases_deg": phase_list, "duration_s": duration, "viscosity_g_um_s": viscosity}
+                "phases_deg": phase_list, "duration_s": duration, "viscosity_g_um_s": viscosity,
+                "ds_um": ds_um, "params": tables[0].attrs.get("params", {}),
+                "steps": int(sum(tb.attrs["info"]["steps"] for tb in tables)),
+                "wall_time_total_s": float(sum(tb.attrs["info"]["wall_s"] for tb in tables))}
     else:
         try:
             table, info = run_rigid(mode=mode, torque_nnm=tau, shear=shear,

@@ -80,6 +80,10 @@ __all__ = [
 BODY_LENGTH = 2.2
 BODY_WIDTH = 0.9
 WRAP_DISTANCE_UM = 1.1
+WIND_MARGIN_UM = 0.3
+WIND_RADIUS_UM = 1.6
+WRAP_MIN_TURNS = 0.5
+WRAP_MIN_ALONGSIDE = 0.3
 
 
 def body_surface_points(length: float, width: float, spacing: float) -> NDArray[np.float64]:
@@ -569,33 +573,65 @@ class FlexibleSwimmer:
         om = (curvatures(s.q, self.rod.ds) - self.rod.kappa)[self.p.n_hook:] * self.rod.ds
         return float(np.max(np.abs(sig))), float(np.max(np.linalg.norm(om, axis=1)))
 
+    def winding(self, s: SwimmerState) -> tuple[float, float]:
+        """How far the filament (past the hook) coils around the body axis.
+
+        Only nodes alongside the body count: axial body-frame coordinate within the body's
+        half length + ``WIND_MARGIN_UM`` and distance from the axis at most
+        ``WIND_RADIUS_UM``.  Returns ``(turns, alongside)``: the net angle swept about the
+        axis by consecutive such nodes, in turns, and the fraction of nodes alongside.  A
+        coiled (wrapped) filament gives about one turn; a filament folded back beside the
+        body by shear gives about 0.1 although its centroid lies as close to the body.
+        """
+        pb = (s.x[self.p.n_hook:] - s.c) @ s.r
+        ok = ((np.abs(pb[:, 0]) <= 0.5 * self.p.body_length_um + WIND_MARGIN_UM)
+              & (np.hypot(pb[:, 1], pb[:, 2]) <= WIND_RADIUS_UM))
+        dang = np.diff(np.unwrap(np.arctan2(pb[:, 2], pb[:, 1])))
+        turns = abs(float(dang[ok[1:] & ok[:-1]].sum())) / (2 * np.pi)
+        return turns, float(ok.mean())
+
     def observables(self, s: SwimmerState) -> dict[str, float]:
-        """Body centre, axis, body–bundle distance and its projection on the axis."""
+        """Body centre, axis, body–bundle distance, its projection on the axis, and the
+        winding of the filament around the body (:meth:`winding`)."""
         axis = s.r @ np.array([1.0, 0.0, 0.0])
         cen = s.x[self.p.n_hook:].mean(axis=0)
         rel = cen - s.c
+        turns, along = self.winding(s)
         return {
             "x_um": s.c[0], "y_um": s.c[1], "z_um": s.c[2],
             "axis_x": axis[0], "axis_y": axis[1], "axis_z": axis[2],
             "p_len_um": float(np.linalg.norm(rel)),
             "proj_um": float(rel @ axis),
+            "winding_turns": turns,
+            "alongside_frac": along,
         }
 
 
 def detect_mode(p_len_um: float, proj_um: float, torque_nnm: float, *,
+                winding_turns: float | None = None, alongside_frac: float | None = None,
                 body_length_um: float = BODY_LENGTH,
                 wrap_distance_um: float = WRAP_DISTANCE_UM) -> str:
     """Swimming mode from the body–bundle geometry.
 
-    ``wrapped`` when the bundle centroid is within ``wrap_distance_um`` (1.1 µm, the
-    paper's experimental criterion) of the body centre, or when the flagellum is folded
-    along the body: its centroid lies past the body's mid-plane, on the side of the free
-    pole (``proj_um >= 0``; the centroid of an unfolded bundle lies ≈ 2.5 µm behind the
-    flagellated pole, ``proj_um ≈ −(L_b/2 + 1.4)``, and a hook bent by 90° still gives
-    ``proj_um ≈ −L_b/2``); otherwise ``push`` for positive (CCW) and ``pull`` for negative
-    torque.  ``body_length_um`` is kept for API compatibility.
+    With ``winding_turns`` (from :meth:`FlexibleSwimmer.winding`): ``wrapped`` when the
+    filament coils around the body, at least ``WRAP_MIN_TURNS`` (½) turn about the body axis
+    with at least ``WRAP_MIN_ALONGSIDE`` (30 %) of its nodes alongside the body.  This tells a
+    wrapped filament from one that shear folds back beside the body (≈ 0.1 turn) although both
+    bring the bundle centroid within 1.1 µm of the body centre.
+
+    Without it (geometry only): ``wrapped`` when the bundle centroid is within
+    ``wrap_distance_um`` (1.1 µm, the paper's experimental criterion) of the body centre, or
+    when it lies past the body's mid-plane on the side of the free pole (``proj_um >= 0``).
+
+    Otherwise ``push`` for positive (CCW) and ``pull`` for negative torque.
+    ``body_length_um`` is kept for API compatibility.
     """
-    if p_len_um < wrap_distance_um or proj_um >= 0.0:
+    if winding_turns is not None:
+        along = 1.0 if alongside_frac is None else alongside_frac
+        wrapped = winding_turns >= WRAP_MIN_TURNS and along >= WRAP_MIN_ALONGSIDE
+    else:
+        wrapped = p_len_um < wrap_distance_um or proj_um >= 0.0
+    if wrapped:
         return "wrapped"
     return "push" if torque_nnm > 0 else "pull"
 

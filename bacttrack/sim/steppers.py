@@ -59,7 +59,7 @@ __all__ = [
 ]
 
 COLUMNS = ["time_s", "x_um", "y_um", "z_um", "axis_x", "axis_y", "axis_z", "motor_rate_hz",
-           "p_len_um", "mode"]
+           "p_len_um", "mode", "winding_turns", "proj_um"]
 SCHEMES = ("explicit", "semi-implicit")
 
 
@@ -196,122 +196,56 @@ def run(
         raise ValueError("adaptive stepping needs scheme='semi-implicit'")
     sw = FlexibleSwimmer(params)
     s = sw.initial_state() if state is None else state.copy()
-    s0 = s.copy()
     nsteps = max(1, int(round(duration_s / dt_s)))
     out_dt = output_interval_s if output_interval_s else duration_s / 100
     if not adaptive:
         out_dt = max(1, int(round(out_dt / dt_s))) * dt_s
     out_dt = min(out_dt, duration_s)
     dt_max = (10 * dt_s if dt_max_s is None else float(dt_max_s)) if adaptive else dt_s
-    dt_min = dt_s / 64
-    rows: list[dict[str, Any]] = []
-    states: list[SwimmerState] = []
-    e_floor = params.a_bend * (params.kappa[0] ** 2 + params.kappa[2] ** 2) * params.length_um
-    e_max = max(sw.energy(s), e_floor)
-    last_angle, last_t = s.motor_angle, 0.0
-    ds = params.ds_um
-
-    def sample(t: float, st: SwimmerState) -> None:
-        nonlocal last_angle, last_t
-        ob = sw.observables(st)
-        rate = (st.motor_angle - last_angle) / (2 * np.pi * (t - last_t)) if t > last_t else 0.0
-        last_angle, last_t = st.motor_angle, t
-        mode = detect_mode(ob["p_len_um"], ob["proj_um"], params.torque_nnm,
-                           body_length_um=params.body_length_um)
-        rows.append({"time_s": t, **{c: ob[c] for c in COLUMNS[1:7]},
-                     "motor_rate_hz": rate, "p_len_um": ob["p_len_um"], "mode": mode})
-        if keep_states:
-            states.append(st.copy())
-
-    def check(s_old: SwimmerState, s_new: SwimmerState) -> tuple[str | None, float]:
-        if not (np.all(np.isfinite(s_new.x)) and np.all(np.isfinite(s_new.q))
-                and np.all(np.isfinite(s_new.c)) and np.all(np.isfinite(s_new.r))):
-            return "non-finite state", math.nan
-        strain, hinge = sw.strain_measures(s_new)
-        en = sw.energy(s_new)
-        if strain > max_strain:
-            return f"strain {strain:.3g} beyond bound {max_strain}", en
-        if hinge > max_hinge_rad:
-            return f"hinge angle deviation {hinge:.3g} rad beyond {max_hinge_rad}", en
-        if en > 10 * e_max:
-            return f"elastic energy grew from {e_max:.3g} to {en:.3g}", en
-        return None, en
-
-    def accuracy(s_old: SwimmerState, s_new: SwimmerState) -> bool:
-        disp = float(np.max(np.linalg.norm(s_new.x - s_old.x, axis=1)))
-        rq = np.einsum("eij,ekj->eik", s_new.q, s_old.q)
-        cos_q = np.clip(0.5 * (np.einsum("eii->e", rq) - 1.0), -1.0, 1.0)
-        rb = s_new.r @ s_old.r.T
-        cos_b = np.clip(0.5 * (np.trace(rb) - 1.0), -1.0, 1.0)
-        rot = float(max(np.arccos(cos_q).max(), np.arccos(cos_b)))
-        return disp <= max_disp_frac * ds and rot <= max_rot_rad
-
-    sample(0.0, s)
+    guard = _StepGuard(sw, s, max_strain=max_strain, max_hinge_rad=max_hinge_rad,
+                       max_rot_rad=max_rot_rad, max_disp_frac=max_disp_frac)
+    rec = _Recorder(sw, s, keep_states=keep_states)
     t0 = time.perf_counter()
     truncated = False
-    k = 0
-    rejected = 0
+    k = rejected = n_ok = 0
     t = 0.0
     dt = dt_s
-    n_ok = 0
     next_out = out_dt
     dt_hist: list[float] = []
     eps_t = 1e-9 * duration_s
     while (t < duration_s - eps_t) if adaptive else (k < nsteps):
-        h = dt
-        if adaptive:
-            h = min(h, next_out - t, duration_s - t)
-        if scheme == "explicit":
-            s_new = explicit_step(sw, s, h)
-        else:
-            try:
-                s_new = semi_implicit_step(sw, s, h, theta=theta)
-            except np.linalg.LinAlgError:
-                s_new = s.copy()
-                s_new.x = np.full_like(s.x, np.nan)
-        reason, en = check(s, s_new)
-        if adaptive and (reason is not None or not accuracy(s, s_new)):
-            if h > dt_min:
-                dt = max(0.5 * h, dt_min)
-                n_ok = 0
-                rejected += 1
-                continue
+        h = min(dt, next_out - t, duration_s - t) if adaptive else dt
+        s_new = _step(sw, s, h, scheme=scheme, theta=theta)
+        reason, en = guard.check(s_new)
+        if adaptive and (reason is not None or not guard.accurate(s, s_new)) and h > dt_s / 64:
+            dt = max(0.5 * h, dt_s / 64)
+            n_ok = 0
+            rejected += 1
+            continue
         if reason is not None:
-            if scheme == "explicit":
-                sug = _round_down(0.5 * stable_explicit_dt(sw, s0))
-                hint = f"use dt <= {sug:.1e} s (or scheme='semi-implicit')"
-            else:
-                sug = _round_down(h / 4)
-                hint = f"use dt <= {sug:.1e} s"
-            raise SimulationUnstable(
-                f"numerical instability with scheme {scheme!r}, dt = {h:.3g} s at step {k + 1} "
-                f"(t = {t + h:.4g} s): {reason}; {hint}",
-                step=k + 1, time_s=t + h, suggested_dt=sug)
-        e_max = max(e_max, en)
+            raise guard.failure(reason, scheme=scheme, h=h, step=k + 1, t_end=t + h)
+        guard.accept(en)
         s = s_new
         k += 1
-        t += h
         if adaptive:
+            t += h
             dt_hist.append(h)
             n_ok += 1
-            if n_ok >= 3:
+            if n_ok >= 3:  # grow slowly after a run of accepted steps
                 dt = min(1.25 * dt, dt_max)
                 n_ok = 0
-        if adaptive:
             due = t >= next_out - eps_t or t >= duration_s - eps_t
         else:
+            t = duration_s if k >= nsteps else k * dt_s
             due = k % max(1, int(round(out_dt / dt_s))) == 0 or k == nsteps
-            t = k * dt_s
-            if k >= nsteps:
-                t = duration_s
         if due:
-            sample(t, s)
+            rec.sample(t, s)
             while next_out <= t + eps_t:
                 next_out += out_dt
         if wall_limit_s is not None and time.perf_counter() - t0 > wall_limit_s:
             truncated = True
             if not due:
-                sample(t, s)
+                rec.sample(t, s)
             break
     wall = time.perf_counter() - t0
     info: dict[str, Any] = {"steps": k, "wall_s": wall, "cost_per_step_s": wall / max(k, 1),
@@ -319,20 +253,120 @@ def run(
     if adaptive:
         info["dt_history"] = np.asarray(dt_hist)
     if keep_states:
-        info["states"] = states
-    return pd.DataFrame(rows, columns=COLUMNS), s, info
+        info["states"] = rec.states
+    return pd.DataFrame(rec.rows, columns=COLUMNS), s, info
+
+
+def _step(sw: FlexibleSwimmer, s: SwimmerState, h: float, *, scheme: str,
+          theta: float) -> SwimmerState:
+    """One step of ``scheme``; a singular implicit system gives a non-finite state, which
+    the guard then reports like any other blow-up."""
+    if scheme == "explicit":
+        return explicit_step(sw, s, h)
+    try:
+        return semi_implicit_step(sw, s, h, theta=theta)
+    except np.linalg.LinAlgError:
+        bad = s.copy()
+        bad.x = np.full_like(s.x, np.nan)
+        return bad
+
+
+class _Recorder:
+    """Samples of the CONTRACT table (and optionally the states) along a run."""
+
+    def __init__(self, sw: FlexibleSwimmer, s: SwimmerState, *, keep_states: bool) -> None:
+        self.sw = sw
+        self.keep_states = keep_states
+        self.rows: list[dict[str, Any]] = []
+        self.states: list[SwimmerState] = []
+        self.last_angle, self.last_t = s.motor_angle, 0.0
+        self.sample(0.0, s)
+
+    def sample(self, t: float, st: SwimmerState) -> None:
+        """Append the observables, mode and mean motor rate since the previous sample."""
+        dt = t - self.last_t
+        rate = (st.motor_angle - self.last_angle) / (2 * np.pi * dt) if dt > 0 else 0.0
+        self.last_angle, self.last_t = st.motor_angle, t
+        ob = self.sw.observables(st)
+        mode = detect_mode(ob["p_len_um"], ob["proj_um"], self.sw.p.torque_nnm,
+                           winding_turns=ob["winding_turns"],
+                           alongside_frac=ob["alongside_frac"])
+        self.rows.append({"time_s": t, **{c: ob[c] for c in COLUMNS[1:7]},
+                          "motor_rate_hz": rate, "p_len_um": ob["p_len_um"], "mode": mode,
+                          "winding_turns": ob["winding_turns"], "proj_um": ob["proj_um"]})
+        if self.keep_states:
+            self.states.append(st.copy())
+
+
+class _StepGuard:
+    """Instability detection (every step) and the adaptive step's accuracy bounds."""
+
+    def __init__(self, sw: FlexibleSwimmer, s0: SwimmerState, *, max_strain: float,
+                 max_hinge_rad: float, max_rot_rad: float, max_disp_frac: float) -> None:
+        p = sw.p
+        self.sw, self.s0 = sw, s0.copy()
+        self.max_strain, self.max_hinge_rad = max_strain, max_hinge_rad
+        self.max_rot_rad, self.max_disp = max_rot_rad, max_disp_frac * p.ds_um
+        floor = p.a_bend * (p.kappa[0] ** 2 + p.kappa[2] ** 2) * p.length_um
+        self.e_max = max(sw.energy(s0), floor)
+
+    def check(self, s: SwimmerState) -> tuple[str | None, float]:
+        """Reason the state is unstable (``None`` if not) and its energy."""
+        if not all(np.all(np.isfinite(a)) for a in (s.x, s.q, s.c, s.r)):
+            return "non-finite state", math.nan
+        strain, hinge = self.sw.strain_measures(s)
+        en = self.sw.energy(s)
+        if strain > self.max_strain:
+            return f"strain {strain:.3g} beyond bound {self.max_strain}", en
+        if hinge > self.max_hinge_rad:
+            return f"hinge angle deviation {hinge:.3g} rad beyond {self.max_hinge_rad}", en
+        if en > 10 * self.e_max:
+            return f"elastic energy grew from {self.e_max:.3g} to {en:.3g}", en
+        return None, en
+
+    def accept(self, energy: float) -> None:
+        """Record the energy of an accepted step (running maximum)."""
+        self.e_max = max(self.e_max, energy)
+
+    def accurate(self, s_old: SwimmerState, s_new: SwimmerState) -> bool:
+        """Whether a step moved every node and turned every triad (and the body) little."""
+        disp = float(np.max(np.linalg.norm(s_new.x - s_old.x, axis=1)))
+        rq = np.einsum("eij,ekj->eik", s_new.q, s_old.q)
+        cos_q = np.clip(0.5 * (np.einsum("eii->e", rq) - 1.0), -1.0, 1.0)
+        rb = s_new.r @ s_old.r.T
+        cos_b = np.clip(0.5 * (np.trace(rb) - 1.0), -1.0, 1.0)
+        rot = float(max(np.arccos(cos_q).max(), np.arccos(cos_b)))
+        return disp <= self.max_disp and rot <= self.max_rot_rad
+
+    def failure(self, reason: str, *, scheme: str, h: float, step: int,
+                t_end: float) -> SimulationUnstable:
+        """The error to raise, with the step to use instead."""
+        if scheme == "explicit":
+            sug = _round_down(0.5 * stable_explicit_dt(self.sw, self.s0))
+            hint = f"use dt <= {sug:.1e} s (or scheme='semi-implicit')"
+        else:
+            sug = _round_down(h / 4)
+            hint = f"use dt <= {sug:.1e} s"
+        return SimulationUnstable(
+            f"numerical instability with scheme {scheme!r}, dt = {h:.3g} s at step {step} "
+            f"(t = {t_end:.4g} s): {reason}; {hint}",
+            step=step, time_s=t_end, suggested_dt=sug)
 
 
 _PARAM_NAMES = {f.name for f in fields(FlexibleParams)}
+DEFAULT_DS_UM = 0.0714
 
 
-def default_dt(scheme: str, mu: float, ds_um: float) -> float:
+def default_dt(scheme: str, mu: float, ds_um: float, *, adaptive: bool = False) -> float:
     """Default step: explicit ~ half the linear limit scaling (μ Δs ε); semi-implicit set by
-    accuracy of the motor rotation (scales with μ)."""
+    accuracy of the motor rotation (scales with μ); adaptive: the initial step (its cap
+    defaults to 10 times that)."""
     from .kernels import WATER_MU
 
     if scheme == "explicit":
         return 2e-8 * (mu / 1e-4) * (ds_um / 0.0303) ** 2 * 2.5
+    if adaptive:
+        return 1e-5 * (mu / WATER_MU)
     return 2e-5 * (mu / WATER_MU)
 
 
@@ -343,13 +377,13 @@ def simulate_flexible(
     phase_deg: float = 0.0,
     duration_s: float = 0.1,
     mu: float | None = None,
-    ds_um: float = 0.1,
+    ds_um: float = DEFAULT_DS_UM,
     dt_s: float | None = None,
     scheme: str = "semi-implicit",
     output_interval_s: float | None = None,
     theta: float = 1.0,
     max_strain: float = 0.1,
-    adaptive: bool = False,
+    adaptive: bool | None = None,
     dt_max_s: float | None = None,
     **params: Any,
 ) -> pd.DataFrame:
@@ -368,7 +402,9 @@ def simulate_flexible(
     mu : float, optional
         Viscosity g/(µm·s); default water (1e-6).
     ds_um : float, optional
-        Rod spacing Δs (µm); 0.1 by default (the paper's 0.0303 is supported but ~30x dearer).
+        Rod spacing Δs (µm); 0.0714 by default (hook of 2 hinges, the coarsest spacing at
+        which the pull/wrapped outcome agrees with Δs = 0.05; the paper's 0.0303 is
+        supported but ~20x dearer).
     dt_s : float, optional
         Time step; default from :func:`default_dt`.
     scheme : {"semi-implicit", "explicit"}, optional
@@ -378,6 +414,7 @@ def simulate_flexible(
         See :func:`run`.
     adaptive, dt_max_s : optional
         Adaptive semi-implicit step (``dt_s`` initial, ``dt_max_s`` cap); see :func:`run`.
+        ``adaptive`` defaults to True for the semi-implicit scheme.
     **params
         Any further :class:`~bacttrack.sim.flexible.FlexibleParams` field (``eps_um``,
         ``n_hook``, ``axis0``, ``body_spacing_um``, …).
@@ -396,7 +433,9 @@ def simulate_flexible(
         raise TypeError(f"unknown parameters: {sorted(unknown)}")
     p = FlexibleParams(torque_nnm=float(torque_nnm), shear_per_s=float(shear_per_s),
                        phase_deg=float(phase_deg), mu=mu, ds_um=float(ds_um), **params)
-    dt = default_dt(scheme, mu, ds_um) if dt_s is None else float(dt_s)
+    if adaptive is None:
+        adaptive = scheme == "semi-implicit"
+    dt = default_dt(scheme, mu, ds_um, adaptive=adaptive) if dt_s is None else float(dt_s)
     df, _, info = run(p, duration_s=duration_s, dt_s=dt, scheme=scheme,
                       output_interval_s=output_interval_s, theta=theta, max_strain=max_strain,
                       adaptive=adaptive, dt_max_s=dt_max_s)
@@ -413,25 +452,37 @@ _GRID_KEYS = {"torque": "torque_nnm", "shear": "shear_per_s", "phase": "phase_de
               "phase_deg": "phase_deg"}
 
 
+def final_mode(table: pd.DataFrame, *, tail: float = 0.1) -> str:
+    """Mode held by most samples of the last ``tail`` fraction of a run (at least 3 samples),
+    so that one sample caught mid-fold does not decide a grid point."""
+    n = max(3, int(round(tail * len(table))))
+    return str(table["mode"].iloc[-n:].mode().iloc[0])
+
+
 def _sweep_one(job: dict[str, Any]) -> dict[str, Any]:
     kw = dict(job)
+    base = {"torque_nnm": kw["torque_nnm"], "shear_per_s": kw["shear_per_s"],
+            "phase_deg": kw["phase_deg"]}
     try:
         df = simulate_flexible(**kw)
-        last = df.iloc[-1]
-        frac = float((df["mode"] == "wrapped").mean())
-        return {"torque_nnm": kw["torque_nnm"], "shear_per_s": kw["shear_per_s"],
-                "phase_deg": kw["phase_deg"], "mode": last["mode"],
-                "p_len_um": float(last["p_len_um"]), "wrapped_fraction": frac,
-                "first_wrapped_s": float(df.loc[df["mode"] == "wrapped", "time_s"].min())
-                if frac > 0 else float("nan"),
-                "x_um": float(last["x_um"]), "y_um": float(last["y_um"]),
-                "z_um": float(last["z_um"]), "error": ""}
     except Exception as exc:  # noqa: BLE001 - reported per grid point
-        return {"torque_nnm": kw["torque_nnm"], "shear_per_s": kw["shear_per_s"],
-                "phase_deg": kw["phase_deg"], "mode": "error", "p_len_um": float("nan"),
-                "wrapped_fraction": float("nan"), "first_wrapped_s": float("nan"),
-                "x_um": float("nan"), "y_um": float("nan"), "z_um": float("nan"),
+        nan = float("nan")
+        return {**base, "mode": "error", "p_len_um": nan, "winding_turns": nan,
+                "max_winding_turns": nan, "wrapped_fraction": nan, "first_wrapped_s": nan,
+                "x_um": nan, "y_um": nan, "z_um": nan, "wall_s": nan,
                 "error": str(exc).splitlines()[0]}
+    last = df.iloc[-1]
+    wrapped = df["mode"] == "wrapped"
+    frac = float(wrapped.mean())
+    return {**base, "mode": final_mode(df), "p_len_um": float(last["p_len_um"]),
+            "winding_turns": float(last["winding_turns"]),
+            "max_winding_turns": float(df["winding_turns"].max()),
+            "wrapped_fraction": frac,
+            "first_wrapped_s": float(df.loc[wrapped, "time_s"].min()) if frac > 0
+            else float("nan"),
+            "x_um": float(last["x_um"]), "y_um": float(last["y_um"]),
+            "z_um": float(last["z_um"]), "wall_s": float(df.attrs["info"]["wall_s"]),
+            "error": ""}
 
 
 def parse_grid(text: str) -> dict[str, list[float]]:
@@ -478,8 +529,10 @@ def sweep(
     Returns
     -------
     DataFrame
-        One row per grid point: ``torque_nnm, shear_per_s, phase_deg, mode, p_len_um,
-        wrapped_fraction, first_wrapped_s, x_um, y_um, z_um, error``.
+        One row per grid point: ``torque_nnm, shear_per_s, phase_deg, mode`` (the final
+        mode, :func:`final_mode`), ``p_len_um, winding_turns`` (at the end),
+        ``max_winding_turns, wrapped_fraction`` (of the samples), ``first_wrapped_s,
+        x_um, y_um, z_um`` (body centre at the end), ``wall_s, error``.
     """
     g = {_GRID_KEYS[k]: list(v) for k, v in grid.items()}
     torques = g.get("torque_nnm", [-4.0])
