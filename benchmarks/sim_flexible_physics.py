@@ -108,7 +108,7 @@ def part_wrap(duration: float = 0.1) -> None:
     print(HDR)
     jobs = [("wrap ds0.05", dict(torque_nnm=-4.0, shear_per_s=50.0, ds_um=0.05, dt=1e-5,
                                  duration=duration, adaptive=True, dt_max=1e-4)),
-            ("wrap ds0.1", dict(torque_nnm=-6.0, shear_per_s=50.0, duration=duration,
+            ("wrap ds0.1", dict(torque_nnm=-6.0, shear_per_s=50.0, ds_um=0.1, duration=duration,
                                 adaptive=True, dt_max=1e-4))]
     for r in _pool(jobs):
         show(r)
@@ -197,8 +197,8 @@ def part_fig6_converge(duration: float = 0.8) -> None:
             jobs.append((f"ds{ds:g}", dict(torque_nnm=t, shear_per_s=g, ds_um=ds, mu=PAPER_MU,
                                            dt=1e-3, adaptive=True, dt_max=1e-2,
                                            duration=duration, out=duration / 80)))
-        jobs.append(("tol/2", dict(torque_nnm=t, shear_per_s=g, mu=PAPER_MU, dt=1e-3,
-                                   adaptive=True, dt_max=1e-2, duration=duration,
+        jobs.append(("tol/2", dict(torque_nnm=t, shear_per_s=g, ds_um=0.0714, mu=PAPER_MU,
+                                   dt=1e-3, adaptive=True, dt_max=1e-2, duration=duration,
                                    out=duration / 80, tol=0.5)))
     rows = _pool(jobs)
     for r in rows:
@@ -220,6 +220,19 @@ def part_fig6_converge(duration: float = 0.8) -> None:
         print(f"tau {t:4.1f} gamma {g:4.0f}   step: halving the adaptive tolerances moves the "
               f"body path by {dev:.3f} um ({100 * dev / span:.1f} %); steps "
               f"{base['steps']} -> {half['steps']}")
+
+
+def part_fig6_converge_fine(duration: float = 0.8) -> None:
+    """Finer spacings for the wrapping case and the outcome next to the γ = 0 threshold."""
+    print(f"# fig6_converge_fine: mu = {PAPER_MU:g}, {duration} s")
+    print(HDR)
+    base = dict(shear_per_s=0.0, mu=PAPER_MU, dt=1e-3, adaptive=True, dt_max=1e-2,
+                duration=duration, out=duration / 80)
+    jobs = [(f"ds{ds:g}", dict(base, torque_nnm=-4.0, ds_um=ds)) for ds in (0.0303, 0.04)]
+    jobs += [(f"ds{ds:g}", dict(base, torque_nnm=t, ds_um=ds))
+             for t in (-3.0, -3.5) for ds in (0.05,)]
+    for r in _pool(jobs):
+        show(r)
 
 
 def part_converge(duration: float = 0.02) -> None:
@@ -253,6 +266,7 @@ def part_cost(n: int = 20) -> None:
 
 
 PARTS = {"fig6": part_fig6, "fig6_converge": part_fig6_converge,
+         "fig6_converge_fine": part_fig6_converge_fine,
          "wrap": part_wrap, "pull": part_pull, "critical": part_critical,
          "critical_coarse": part_critical_coarse,
          "paper": part_paper, "converge": part_converge, "cost": part_cost}

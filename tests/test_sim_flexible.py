@@ -208,3 +208,24 @@ def test_viscosity_scaling_is_exact():
     assert np.abs(a.c - b.c).max() < 1e-6
     c = run(_tiny(mu=1e-5, shear_per_s=40.0), duration_s=4e-3, dt_s=2e-4)[1]
     assert np.abs(a.c - c.c).max() > 1e-4  # the same shear at 10x viscosity is not equivalent
+
+
+def test_critical_torque_thresholds_from_a_known_map():
+    import pandas as pd
+
+    from bacttrack.sim.steppers import critical_torque
+
+    # gamma 0: clean threshold between 3 and 3.5; gamma 20: one phase wraps at 2, all from 5;
+    # gamma 50: all wrap at 3.5 but not at 4 (so the phase-independent threshold is 5)
+    modes = {0.0: {2: "pp", 3: "pp", 3.5: "ww", 4: "ww", 5: "ww"},
+             20.0: {2: "pw", 3: "pw", 3.5: "wp", 4: "pw", 5: "ww"},
+             50.0: {2: "pp", 3: "pw", 3.5: "ww", 4: "wp", 5: "ww"}}
+    rows = [{"torque_nnm": -tq, "shear_per_s": g, "phase_deg": 180.0 * i,
+             "mode": "wrapped" if m == "w" else "pull"}
+            for g, per in modes.items() for tq, ms in per.items() for i, m in enumerate(ms)]
+    crit = critical_torque(pd.DataFrame(rows)).set_index("shear_per_s")
+    assert crit.loc[0.0].tolist() == [3.0, 3.5, 3.5]
+    assert np.isnan(crit.loc[20.0, "max_abs_torque_all_pull"])
+    assert crit.loc[20.0, "min_abs_torque_all_wrapped"] == 5.0
+    assert crit.loc[20.0, "min_abs_torque_any_wrapped"] == 2.0
+    assert crit.loc[50.0].tolist() == [2.0, 5.0, 3.0]

@@ -125,7 +125,7 @@ def run_rigid(
 def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
                ds_um: float, out_dt: float, out: Path) -> None:
     """``--flexible --sweep``: a grid of flexible runs, final modes table and map."""
-    from .steppers import parse_grid, sweep
+    from .steppers import critical_torque, parse_grid, sweep
 
     try:
         grid = parse_grid(spec)
@@ -138,6 +138,13 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
                   output_interval_s=min(out_dt, duration / 20))
     click.echo(f"wrote {out} ({len(table)} grid points) and {out.with_suffix('.png')}",
                err=True)
+    ok = table[table["mode"] != "error"]
+    if len(ok):
+        click.echo("wrapping thresholds |τ| (nN·nm) per shear rate:\n"
+                   + critical_torque(ok).to_string(index=False), err=True)
+    n_err = len(table) - len(ok)
+    if n_err:
+        click.echo(f"{n_err} grid point(s) failed; see the error column of {out}", err=True)
 
 
 @click.command("simulate")
@@ -154,7 +161,8 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
 @click.option("--duration", type=float, default=0.8, show_default=True, metavar="S",
               help="Simulated time (s).")
 @click.option("--viscosity", type=float, default=WATER_MU, show_default=True,
-              help="Viscosity in g/(µm·s); water = 1e-6 (the paper's table: 1e-4).")
+              help="Viscosity in g/(µm·s); water = 1e-6. The paper's table gives 1e-4, at "
+              "which its Figure-6 shear rates act 100x more strongly (only γμ/τ matters).")
 @click.option("--spacing", type=float, default=DEFAULT_SPACING_UM, show_default=True,
               help="Point spacing on the body (µm); the filament uses half of it.")
 @click.option("--fps", type=float, default=100.0, show_default=True,

@@ -145,7 +145,8 @@ class FlexibleParams:
     mu : float
         Viscosity in g/(µm·s) (water 1e-6 by default; the paper's table: 1e-4).
     ds_um : float
-        Rod spacing Δs (µm).
+        Rod spacing Δs (µm); 0.0714 resolves the hook with 2 hinges (see the convergence
+        study in ``benchmarks/sim_flexible_physics.py``).
     eps_um : float or None
         Regularisation ε (µm); ``None`` -> max(3·0.0303, Δs).
     length_um : float
@@ -176,7 +177,7 @@ class FlexibleParams:
     shear_per_s: float = 0.0
     phase_deg: float = 0.0
     mu: float = kn.WATER_MU
-    ds_um: float = 0.1
+    ds_um: float = 0.0714
     eps_um: float | None = None
     length_um: float = FLAGELLUM_LENGTH
     hook_length_um: float = 4 * DS_PAPER

@@ -568,37 +568,64 @@ def mode_summary(table: pd.DataFrame) -> pd.DataFrame:
 
 
 def critical_torque(table: pd.DataFrame) -> pd.DataFrame:
-    """Smallest |τ| at which every phase wraps and largest |τ| at which none does, per γ."""
+    """Wrapping thresholds per shear rate, from the per-(|τ|, γ) outcomes.
+
+    Returns one row per γ: ``max_abs_torque_all_pull`` -- the largest |τ| up to which no
+    phase wraps at any torque of the grid; ``min_abs_torque_all_wrapped`` -- the smallest
+    |τ| from which every phase wraps at every larger torque of the grid (the paper's
+    phase-independent threshold); ``min_abs_torque_any_wrapped`` -- the smallest |τ| at
+    which some phase wraps.  NaN where the grid does not bracket the threshold.
+    """
     summ = mode_summary(table)
     rows = []
+    nan = float("nan")
     for g, sub in summ.groupby("shear_per_s"):
-        wr = sub.loc[sub["outcome"] == "wrapped", "abs_torque"]
-        nw = sub.loc[sub["outcome"] != "wrapped", "abs_torque"]
-        rows.append({"shear_per_s": g,
-                     "max_abs_torque_not_wrapped": float(nw.max()) if len(nw) else float("nan"),
-                     "min_abs_torque_wrapped": float(wr.min()) if len(wr) else float("nan")})
+        sub = sub.sort_values("abs_torque")
+        tq = sub["abs_torque"].to_numpy(float)
+        out = sub["outcome"].to_numpy()
+        wrapped = out == "wrapped"
+        none = (out != "wrapped") & (out != "either")
+        n_pull = int(np.argmin(none)) if not none.all() else len(none)
+        tail = int(np.argmin(wrapped[::-1])) if not wrapped.all() else len(wrapped)
+        anyw = ~none
+        rows.append({
+            "shear_per_s": g,
+            "max_abs_torque_all_pull": float(tq[n_pull - 1]) if n_pull else nan,
+            "min_abs_torque_all_wrapped": float(tq[len(tq) - tail]) if tail else nan,
+            "min_abs_torque_any_wrapped": float(tq[anyw][0]) if anyw.any() else nan,
+        })
     return pd.DataFrame(rows)
 
 
 def plot_mode_map(table: pd.DataFrame, path: str | Path, *, title: str | None = None) -> Path:
-    """Figure-6D-style map: |τ| vs γ, circles wrapped, crosses pull, triangles either."""
+    """Figure-6D-style map: |τ| vs γ, circles wrapped, crosses pull, triangles either (with
+    the number of phases that wrapped)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     summ = mode_summary(table)
-    fig, ax = plt.subplots(figsize=(4.5, 3.6))
-    style = {"wrapped": ("o", "tab:blue"), "pull": ("x", "tab:red"), "push": ("+", "tab:green"),
-             "either": ("^", "tab:purple")}
+    ok = table[table["mode"] != "error"].assign(abs_torque=table["torque_nnm"].abs())
+    frac = ok.groupby(["abs_torque", "shear_per_s"])["mode"].agg(
+        lambda m: f"{int((m == 'wrapped').sum())}/{len(m)}")
+    fig, ax = plt.subplots(figsize=(5.4, 3.6))
+    # Okabe-Ito colours, as in the analysis plots
+    style = {"wrapped": ("o", "#0072B2"), "pull": ("x", "#D55E00"), "push": ("+", "#009E73"),
+             "either": ("^", "#CC79A7")}
     for outcome, (mk, col) in style.items():
         sub = summ[summ["outcome"] == outcome]
         if len(sub):
             kw = {"facecolors": "none", "edgecolors": col} if mk in "o^" else {"c": col}
             ax.scatter(sub["shear_per_s"], sub["abs_torque"], marker=mk, s=60, label=outcome, **kw)
+    for (tq, g), txt in frac.items():
+        if summ.loc[(summ["abs_torque"] == tq) & (summ["shear_per_s"] == g), "outcome"].iloc[0] \
+                == "either":
+            ax.annotate(txt, (g, tq), xytext=(6, -3), textcoords="offset points", fontsize=7)
     ax.set_xlabel("shear rate γ (1/s)")
     ax.set_ylabel("|τ| (nN·nm)")
-    ax.legend(frameon=False, fontsize=8)
+    ax.legend(frameon=False, fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0),
+              title="outcome\n(n/N: phases\n wrapped)", title_fontsize=7)
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
