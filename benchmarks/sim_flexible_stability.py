@@ -26,7 +26,7 @@ from bacttrack.sim.steppers import (
 )
 
 
-def explicit_map(ds_list=(0.25, 0.167, 0.1), steps=300):
+def explicit_map(ds_list=(0.25, 0.167, 0.1, 0.0714, 0.0303), steps=300):
     print("# (a) explicit forward Euler: largest stable dt (tau=-4 nN nm, gamma=50/s, water)")
     print(f"{'ds_um':>7} {'n_nodes':>7} {'dt_linear_s':>12} {'dt_ladder_s':>12} {'s/step':>8}")
     for ds in ds_list:
