@@ -67,6 +67,8 @@ def test_phases_and_frames(tmp_path):
         ["--mode", "wrapped", "--torque", "4"],
         ["--phases", "0"],
         ["--mode", "sideways"],
+        ["--flexible", "--ds", "0.5"],
+        ["--flexible", "--ds", "nan"],
     ],
 )
 def test_bad_parameters_exit_2(tmp_path, args):
@@ -129,3 +131,17 @@ def test_flexible_sweep_writes_table_and_map(tmp_path):
     bad = CliRunner().invoke(simulate, ["--flexible", "--sweep", "spin=3", "--out",
                                         str(tmp_path / "x.csv")])
     assert bad.exit_code == 2 and "spin" in bad.output
+
+
+def test_flexible_single_run_table_and_sidecar(tmp_path):
+    out = tmp_path / "flex.csv"
+    res = CliRunner().invoke(simulate, ["--flexible", "--mode", "pull", "--shear", "0",
+                                        "--duration", "0.0003", "--fps", "10000",
+                                        "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    table = pd.read_csv(out)
+    for col in ("time_s", "x_um", "mode", "p_len_um", "winding_turns"):
+        assert col in table
+    assert table["mode"].iloc[0] == "pull" and np.isclose(table["time_s"].iloc[-1], 3e-4)
+    side = json.loads(out.with_suffix(".json").read_text())
+    assert side["model"] == "flexible" and side["ds_um"] == 0.0714 and side["steps"] > 0

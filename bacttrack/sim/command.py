@@ -171,7 +171,7 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
               help="Fixed RK4 step (s); default adaptive Dormand–Prince.")
 @click.option("--flexible", is_flag=True, help="Kirchhoff-rod flagellum (part 2).")
 @click.option("--ds", "ds_um", type=float, default=0.0714, show_default=True, metavar="UM",
-              help="With --flexible: rod spacing Δs in µm (the paper's 0.0303 is ~20x dearer).")
+              help="With --flexible: rod spacing Δs in µm (the paper's 0.0303 is ~45x dearer).")
 @click.option("--sweep", "sweep_spec", default=None, metavar="GRID",
               help="With --flexible: a grid such as 'torque=-2,-3,-4;shear=0,20,50;phase=0' "
               "run in parallel; writes the table of final modes to --out and a map PNG.")

@@ -404,7 +404,7 @@ def simulate_flexible(
     ds_um : float, optional
         Rod spacing Δs (µm); 0.0714 by default (hook of 2 hinges, the coarsest spacing at
         which the pull/wrapped outcome agrees with Δs = 0.05; the paper's 0.0303 is
-        supported but ~20x dearer).
+        supported but ~45x dearer).
     dt_s : float, optional
         Time step; default from :func:`default_dt`.
     scheme : {"semi-implicit", "explicit"}, optional
