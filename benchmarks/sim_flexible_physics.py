@@ -172,16 +172,26 @@ PAPER_MU = 1e-4
 
 
 def part_fig6(duration: float = 0.8) -> None:
-    """Figure 6D at the paper's table viscosity: |τ| 2-5, γ 0/20/50, 4 phases, 0.8 s
-    (the paper's run length), Δs 0.0714, adaptive semi-implicit step."""
-    print(f"# fig6: mu = {PAPER_MU:g}, {duration} s, ds 0.0714, adaptive, phases 0/90/180/270")
+    """Figure 6D at the paper's table viscosity: |τ| 2-5, γ 0/20/50, 0.8 s (the paper's run
+    length), Δs 0.0714, adaptive semi-implicit step; 8 phases under shear, 4 at γ = 0 (there
+    the phase is an exact symmetry).  ~2.6 h of CPU, 80 min on 2 cores."""
+    import pandas as pd
+
+    from bacttrack.sim.steppers import plot_mode_map
+
+    print(f"# fig6: mu = {PAPER_MU:g}, {duration} s, ds 0.0714, adaptive")
     t0 = time.perf_counter()
     OUT.mkdir(parents=True, exist_ok=True)
-    tab = sweep({"torque_nnm": [-2.0, -3.0, -3.5, -4.0, -5.0],
-                 "shear_per_s": [0.0, 20.0, 50.0], "phase_deg": [0.0, 90.0, 180.0, 270.0]},
-                workers=2, out_csv=OUT / "sim_flexible_fig6.csv",
-                out_png=OUT / "sim_flexible_fig6.png", duration_s=duration, mu=PAPER_MU,
-                output_interval_s=duration / 80)
+    torques = [-2.0, -3.0, -3.5, -4.0, -5.0]
+    kw = dict(workers=2, duration_s=duration, mu=PAPER_MU, output_interval_s=duration / 80)
+    still = sweep({"torque_nnm": torques, "shear_per_s": [0.0],
+                   "phase_deg": [0.0, 90.0, 180.0, 270.0]}, **kw)
+    shear = sweep({"torque_nnm": torques, "shear_per_s": [20.0, 50.0],
+                   "phase_deg": list(np.arange(8) * 45.0)}, **kw)
+    tab = pd.concat([still, shear], ignore_index=True)
+    tab.to_csv(OUT / "sim_flexible_fig6.csv", index=False)
+    plot_mode_map(tab, OUT / "sim_flexible_fig6.png",
+                  title=f"flexible model, μ = {PAPER_MU:g} g/(µm·s), {duration} s, Δs 0.0714 µm")
     report_critical(tab)
     print(f"# sweep wall {time.perf_counter() - t0:.0f} s")
 
