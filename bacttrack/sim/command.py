@@ -11,6 +11,7 @@ import click
 import numpy as np
 import pandas as pd
 
+from .flexible import DEFAULT_DS_UM
 from .geometry import DEFAULT_EPS_UM, DEFAULT_SPACING_UM, make_swimmer
 from .kernels import WATER_MU
 from .rigid import RigidModel, SimulationError, integrate
@@ -170,7 +171,7 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
 @click.option("--dt", type=float, default=None,
               help="Fixed RK4 step (s); default adaptive Dormand–Prince.")
 @click.option("--flexible", is_flag=True, help="Kirchhoff-rod flagellum (part 2).")
-@click.option("--ds", "ds_um", type=float, default=0.0714, show_default=True, metavar="UM",
+@click.option("--ds", "ds_um", type=float, default=DEFAULT_DS_UM, show_default=True, metavar="UM",
               help="With --flexible: rod spacing Δs in µm (the paper's 0.0303 is ~45x dearer).")
 @click.option("--sweep", "sweep_spec", default=None, metavar="GRID",
               help="With --flexible: a grid such as 'torque=-2,-3,-4;shear=0,20,50;phase=0' "

@@ -80,6 +80,7 @@ __all__ = [
 BODY_LENGTH = 2.2
 BODY_WIDTH = 0.9
 WRAP_DISTANCE_UM = 1.1
+DEFAULT_DS_UM = 0.0714  # hook of 2 hinges; the coarsest spacing whose outcome agrees with 0.05
 WIND_MARGIN_UM = 0.3
 WIND_RADIUS_UM = 1.6
 WRAP_MIN_TURNS = 0.5
@@ -177,7 +178,7 @@ class FlexibleParams:
     shear_per_s: float = 0.0
     phase_deg: float = 0.0
     mu: float = kn.WATER_MU
-    ds_um: float = 0.0714
+    ds_um: float = DEFAULT_DS_UM
     eps_um: float | None = None
     length_um: float = FLAGELLUM_LENGTH
     hook_length_um: float = 4 * DS_PAPER

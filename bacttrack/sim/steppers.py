@@ -43,7 +43,13 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from .flexible import FlexibleParams, FlexibleSwimmer, SwimmerState, detect_mode
+from .flexible import (
+    DEFAULT_DS_UM,
+    FlexibleParams,
+    FlexibleSwimmer,
+    SwimmerState,
+    detect_mode,
+)
 
 __all__ = [
     "SimulationUnstable",
@@ -354,7 +360,6 @@ class _StepGuard:
 
 
 _PARAM_NAMES = {f.name for f in fields(FlexibleParams)}
-DEFAULT_DS_UM = 0.0714
 
 
 def default_dt(scheme: str, mu: float, ds_um: float, *, adaptive: bool = False) -> float:
