@@ -2,8 +2,8 @@
 
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/sim_flexible_physics.py [part ...]``
 with parts ``wrap pull critical critical_coarse paper converge cost`` (water) and
-``fig6 fig6_converge`` (the paper's table viscosity μ = 1e-4, where the Figure-6 result
-lives; see below).  Default: all (~2 h on 2 cores).
+``fig6 fig6_converge fig6_converge_fine hook_slip hook_stiff`` (the paper's table viscosity
+μ = 1e-4, where the Figure-6 result lives; see below).  Default: all (~2 h on 2 cores).
 Every part prints a table; the ``critical*`` parts also write
 ``$SIM_FLEXIBLE_OUT/sim_flexible_map_ds*.csv`` and ``.png`` (Figure-6D-style maps;
 default folder /tmp/sim_flexible).
@@ -55,6 +55,12 @@ def wrap_time(df, hold: int = 3) -> float:
     return float("nan")
 
 
+def _time_mean(df, col: str) -> float:
+    """Time average of a per-interval rate column (samples may be unevenly spaced)."""
+    dt = np.diff(df["time_s"].to_numpy())
+    return float(np.sum(df[col].to_numpy()[1:] * dt) / np.sum(dt))
+
+
 def one(label: str, *, duration: float, dt: float = DT, adaptive: bool = False,
         dt_max: float | None = None, out: float = 5e-4, tol: float = 1.0, **kw) -> dict:
     p = FlexibleParams(**{"mu": WATER, **kw})
@@ -71,6 +77,9 @@ def one(label: str, *, duration: float, dt: float = DT, adaptive: bool = False,
            "traj": df[["x_um", "y_um", "z_um"]].to_numpy(),
            "min_plen": float(df["p_len_um"].min()), "final_plen": ob["p_len_um"],
            "final_proj": ob["proj_um"], "motor_hz": float(df["motor_rate_hz"].iloc[-5:].mean()),
+           "motor_mean": _time_mean(df, "motor_rate_hz"),
+           "fil_mean": _time_mean(df, "filament_rate_hz"),
+           "motor_max": float(df["motor_rate_hz"].iloc[1:].abs().max()),
            "body_disp": float(np.linalg.norm(s.c - np.asarray(p.center0))),
            "steps": info["steps"], "rejected": info["rejected"], "wall_s": info["wall_s"]}
     return row
@@ -245,6 +254,39 @@ def part_fig6_converge_fine(duration: float = 0.8) -> None:
         show(r)
 
 
+def part_hook_slip(duration: float = 0.15) -> None:
+    """Torque transmission through the compliant hook: the motor's and the helix's mean
+    turn rates (relative to the body) over the start of the τ = −4 wrap, γ = 0, at the
+    paper's viscosity, against Δs (2, 3, 4 and 5 hook hinges), a 2x stiffer hook and a
+    smaller torque.  A motor running ahead of the helix means the hook slips."""
+    print(f"# hook_slip: mu = {PAPER_MU:g}, tau -4 (and -2), gamma 0, first {duration} s")
+    base = dict(shear_per_s=0.0, mu=PAPER_MU, dt=1e-3, adaptive=True, dt_max=1e-2,
+                duration=duration, out=duration / 100)
+    jobs = [(f"ds{ds:g}", dict(base, torque_nnm=-4.0, ds_um=ds))
+            for ds in (0.0714, 0.04, 0.0303, 0.0242)]
+    jobs += [("ds0.0303 a/12.5", dict(base, torque_nnm=-4.0, ds_um=0.0303, hook_factor=12.5)),
+             ("ds0.0303 tau-2", dict(base, torque_nnm=-2.0, ds_um=0.0303))]
+    print(f"{'case':>16} {'hinges':>6} {'motor_hz':>9} {'helix_hz':>9} {'ratio':>6} "
+          f"{'max|motor|':>10} {'wall_s':>7}")
+    for (label, kw), r in zip(jobs, _pool(jobs), strict=True):
+        n_hook = FlexibleParams(ds_um=kw["ds_um"]).n_hook
+        print(f"{label:>16} {n_hook:6d} {r['motor_mean']:9.2f} {r['fil_mean']:9.2f} "
+              f"{r['motor_mean'] / r['fil_mean']:6.1f} {r['motor_max']:10.1f} "
+              f"{r['wall_s']:7.1f}", flush=True)
+
+
+def part_hook_stiff(duration: float = 0.8) -> None:
+    """The τ = −4, γ = 0 wrap against Δs with a hook twice as stiff (a/12.5), which does not
+    slip at the paper's spacing."""
+    print(f"# hook_stiff: mu = {PAPER_MU:g}, hook a/12.5, tau -4, gamma 0, {duration} s")
+    print(HDR)
+    base = dict(shear_per_s=0.0, mu=PAPER_MU, dt=1e-3, adaptive=True, dt_max=1e-2,
+                duration=duration, out=duration / 80, hook_factor=12.5, torque_nnm=-4.0)
+    jobs = [(f"ds{ds:g} a/12.5", dict(base, ds_um=ds)) for ds in (0.0303, 0.0714, 0.04)]
+    for r in _pool(jobs):
+        show(r)
+
+
 def part_converge(duration: float = 0.02) -> None:
     print(f"# convergence of the outcome: tau=-4, gamma=50, water, {duration} s")
     print(HDR)
@@ -276,7 +318,8 @@ def part_cost(n: int = 20) -> None:
 
 
 PARTS = {"fig6": part_fig6, "fig6_converge": part_fig6_converge,
-         "fig6_converge_fine": part_fig6_converge_fine,
+         "fig6_converge_fine": part_fig6_converge_fine, "hook_slip": part_hook_slip,
+         "hook_stiff": part_hook_stiff,
          "wrap": part_wrap, "pull": part_pull, "critical": part_critical,
          "critical_coarse": part_critical_coarse,
          "paper": part_paper, "converge": part_converge, "cost": part_cost}

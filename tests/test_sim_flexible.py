@@ -229,3 +229,61 @@ def test_critical_torque_thresholds_from_a_known_map():
     assert crit.loc[20.0, "min_abs_torque_all_wrapped"] == 5.0
     assert crit.loc[20.0, "min_abs_torque_any_wrapped"] == 2.0
     assert crit.loc[50.0].tolist() == [2.0, 5.0, 3.0]
+
+
+def _repulsion_energy(sw, s):
+    return sw.energy(s) - sw.energy(s, elastic_only=True) - _attachment_energy(sw, s)
+
+
+def _attachment_energy(sw, s):
+    e, pole = sw._body_terms(s)
+    d = s.x[0] - pole
+    return 0.5 * sw.k_pos * d @ d + 0.5 * sw.k_ang * np.sum((s.q[0][:, 2] - e) ** 2)
+
+
+@pytest.mark.parametrize("ds", [0.1, 0.0714, 0.05, 0.0303])
+def test_repulsion_per_unit_length_does_not_depend_on_spacing(ds):
+    # a filament lying straight along the body at depth 0.04 µm inside the 0.1 µm range:
+    # the paper's repulsion is a force density, so its energy is (length)·k·pen³/(3 d0)
+    sw = FlexibleSwimmer(FlexibleParams(ds_um=ds))
+    depth, d0 = 0.04, sw.p.rep_range_um
+    m = sw.n - sw.p.n_hook
+    a = np.arange(m) * ds - 0.8
+    inside = np.abs(a) <= sw.body_half
+    y = np.where(inside, sw.body_rad + d0 - depth, 3.0)
+    s = _filament_state(sw, np.column_stack([a, y, np.zeros(m)]))
+    length = ds * np.count_nonzero(inside[sw.rep_first - sw.p.n_hook:])
+    expected = length * sw.p.rep_strength * depth**3 / (3 * d0)
+    assert _repulsion_energy(sw, s) == pytest.approx(expected, rel=1e-9)
+    assert expected > 0
+
+
+def test_filament_turn_counts_a_rigid_turn_about_the_body_axis():
+    from bacttrack.sim.rod import rotation_matrices
+
+    sw = FlexibleSwimmer(FlexibleParams(ds_um=0.1))
+    s = sw.initial_state()
+    e = s.r @ sw.normal_body
+    delta = 0.01
+    rot = rotation_matrices(delta * e)
+    dq = np.zeros(sw.ndof)
+    dq[: 3 * sw.n] = ((s.x - s.c) @ rot.T + s.c - s.x).ravel()
+    dq[3 * sw.n: sw.nf] = np.tile(delta * e, sw.n - 1)
+    s1 = sw.advance(s, dq)
+    # the filament turned by δ about E relative to the body, in the motor's sense
+    assert s1.filament_angle == pytest.approx(delta, rel=1e-9)
+    assert s1.motor_angle == pytest.approx(delta, rel=1e-9)
+    # the whole swimmer turning together is no turn of the filament relative to the body
+    dq[sw.nf + 3:] = delta * e
+    s2 = sw.advance(s, dq)
+    assert abs(s2.filament_angle) < 1e-12 and abs(s2.motor_angle) < 1e-12
+
+
+def test_stiff_hook_passes_the_motor_turn_on_to_the_filament():
+    # with a hook as stiff as the filament the helix turns with the motor in steady state
+    p = FlexibleParams(**{**TINY, "torque_nnm": -4.0, "hook_factor": 1.0})
+    df, _, _ = run(p, duration_s=0.02, dt_s=1e-5, adaptive=True, dt_max_s=1e-4,
+                   output_interval_s=0.002)
+    motor, fil = df["motor_rate_hz"].iloc[-1], df["filament_rate_hz"].iloc[-1]
+    assert motor < -100  # clockwise, a few hundred Hz in water
+    assert fil == pytest.approx(motor, rel=0.02)

@@ -18,8 +18,9 @@ Model (supplementary "Mathematical framework" of the paper, with the changes sta
   hook stiffness a_hook/Δs (rotation about E is free: that is the motor).  The motor applies
   +τE to the first triad and −τE to the body.  Positive τ = counter-clockwise (push).
 * **Repulsion**: nodes beyond ``rep_start_um`` of arc length feel a short-range repulsion
-  from the body surface, energy k (d₀ − d)³/(3d₀) for distance d < d₀, with the reaction on
-  the body.
+  from the body surface, energy Δs·k (d₀ − d)³/(3d₀) per node for distance d < d₀, with the
+  reaction on the body.  The Δs weight makes it the quadrature of the paper's force
+  *density* ∫ f^r ds, so the repulsion per unit length does not change with the spacing.
 * **Equations of motion** (paper's Eq. "update" without the optional local drag terms):
   Ẋ = u(X), Ḋʲ = w × Dʲ with u, w = ½∇×u from the regularized Stokeslets of all point
   forces and the rotlets of all point torques (kernels of :mod:`bacttrack.sim.kernels`,
@@ -81,6 +82,7 @@ BODY_LENGTH = 2.2
 BODY_WIDTH = 0.9
 WRAP_DISTANCE_UM = 1.1
 DEFAULT_DS_UM = 0.0714  # hook of 2 hinges; the coarsest spacing whose outcome agrees with 0.05
+REP_STRENGTH = 1.0 / DEFAULT_DS_UM  # nN/µm²: 1 nN/µm per node at the default spacing
 WIND_MARGIN_UM = 0.3
 WIND_RADIUS_UM = 1.6
 WRAP_MIN_TURNS = 0.5
@@ -167,7 +169,8 @@ class FlexibleParams:
     center0 : tuple
         Initial body centre.
     rep_strength : float
-        Repulsion k (nN/µm); force k·d₀ at contact.
+        Repulsion density k (nN/µm²): force per unit length k·d₀ at contact.  The paper
+        gives no value; the default is 1 nN/µm per node at the default Δs.
     rep_range_um : float
         Repulsion range d₀.
     rep_start_um : float
@@ -195,7 +198,7 @@ class FlexibleParams:
     body_spacing_um: float = 0.2
     axis0: tuple[float, float, float] = (0.0, 1.0, 0.0)
     center0: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rep_strength: float = 1.0
+    rep_strength: float = REP_STRENGTH
     rep_range_um: float = 0.1
     rep_start_um: float = 0.3
 
@@ -216,18 +219,21 @@ class FlexibleParams:
 class SwimmerState:
     """Configuration: flagellum nodes ``x`` (n,3), edge triads ``q`` (n-1,3,3), body centre
     ``c`` (3,) and body rotation ``r`` (3,3, body -> lab), motor angle ``motor_angle``
-    (rad, flagellum relative to body about E, accumulated)."""
+    (rad, first triad relative to the body about E, accumulated) and filament angle
+    ``filament_angle`` (rad, distal filament relative to the body about E, accumulated; it
+    falls behind the motor angle when the hook slips instead of passing the torque on)."""
 
     x: NDArray[np.float64]
     q: NDArray[np.float64]
     c: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
     r: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
     motor_angle: float = 0.0
+    filament_angle: float = 0.0
 
     def copy(self) -> SwimmerState:
         """Deep copy."""
         return SwimmerState(self.x.copy(), self.q.copy(), self.c.copy(), self.r.copy(),
-                            self.motor_angle)
+                            self.motor_angle, self.filament_angle)
 
 
 def _cross(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -285,6 +291,9 @@ class FlexibleSwimmer:
         self.nf = 3 * self.n + 3 * (self.n - 1)
         self.ndof = self.nf + (6 if params.with_body else 0)
         self.rep_first = int(np.ceil(params.rep_start_um / ds))
+        self.k_rep = params.rep_strength * ds  # per node
+        # nodes past the hook and the taper: the helix proper, whose rotation is counted
+        self.distal_first = min(self.n - 2, params.n_hook + int(np.ceil(params.taper_um / ds)) + 1)
         rad = 0.5 * params.body_width_um
         self.body_rad = rad
         self.body_half = 0.5 * params.body_length_um - rad
@@ -347,7 +356,7 @@ class FlexibleSwimmer:
         dist, _ = self._body_distance(s)
         d0 = self.p.rep_range_um
         pen = np.clip(d0 - dist, 0.0, None)
-        en += float(np.sum(self.p.rep_strength * pen**3 / (3 * d0)))
+        en += float(np.sum(self.k_rep * pen**3 / (3 * d0)))
         return float(en)
 
     def _body_distance(self, s: SwimmerState):
@@ -380,7 +389,7 @@ class FlexibleSwimmer:
         d0 = self.p.rep_range_um
         act = dist < d0
         if np.any(act):
-            du = -self.p.rep_strength * (d0 - dist[act]) ** 2 / d0  # dU/dd
+            du = -self.k_rep * (d0 - dist[act]) ** 2 / d0  # dU/dd
             fn = du[:, None] * nrm[act]
             idx = np.nonzero(act)[0] + self.rep_first
             gx[idx] += fn
@@ -511,9 +520,21 @@ class FlexibleSwimmer:
             r = rotate_frames(s.r[None], dtb[None])[0]
             e = s.r @ self.normal_body
             ang = s.motor_angle + float((dth[0] - dtb) @ e)
+            fil = s.filament_angle + self._filament_turn(s, dth, dtb)
         else:
             ang = s.motor_angle + float(dth[0] @ s.q[0][:, 2])
-        return SwimmerState(x=x, q=q, c=c, r=r, motor_angle=ang)
+            fil = s.filament_angle + self._filament_turn(s, dth, np.zeros(3))
+        return SwimmerState(x=x, q=q, c=c, r=r, motor_angle=ang, filament_angle=fil)
+
+    def _filament_turn(self, s: SwimmerState, dth: NDArray[np.float64],
+                       dtb: NDArray[np.float64]) -> float:
+        """Turn (rad) of the helix past the hook and taper relative to the body: the size of
+        the mean material rotation of its triads, signed by its sense about the helix chord
+        (proximal -> distal end, so the sign matches the motor's).  A helix turning rigidly
+        with the motor gives the motor's turn; it falls behind when the hook slips."""
+        k = self.distal_first
+        w = dth[k:].mean(axis=0) - dtb
+        return float(np.linalg.norm(w)) * (1.0 if w @ (s.x[-1] - s.x[k]) >= 0 else -1.0)
 
     def hessian(self, s: SwimmerState, h: float = 1e-7, *, central: bool = False,
                 symmetric: bool = True) -> NDArray[np.float64]:

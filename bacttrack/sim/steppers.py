@@ -65,7 +65,7 @@ __all__ = [
 ]
 
 COLUMNS = ["time_s", "x_um", "y_um", "z_um", "axis_x", "axis_y", "axis_z", "motor_rate_hz",
-           "p_len_um", "mode", "winding_turns", "proj_um"]
+           "p_len_um", "mode", "winding_turns", "proj_um", "filament_rate_hz"]
 SCHEMES = ("explicit", "semi-implicit")
 
 
@@ -285,21 +285,24 @@ class _Recorder:
         self.keep_states = keep_states
         self.rows: list[dict[str, Any]] = []
         self.states: list[SwimmerState] = []
-        self.last_angle, self.last_t = s.motor_angle, 0.0
+        self.last_angle, self.last_fil, self.last_t = s.motor_angle, s.filament_angle, 0.0
         self.sample(0.0, s)
 
     def sample(self, t: float, st: SwimmerState) -> None:
         """Append the observables, mode and mean motor rate since the previous sample."""
         dt = t - self.last_t
-        rate = (st.motor_angle - self.last_angle) / (2 * np.pi * dt) if dt > 0 else 0.0
-        self.last_angle, self.last_t = st.motor_angle, t
+        turn = 2 * np.pi * dt if dt > 0 else np.inf
+        rate = (st.motor_angle - self.last_angle) / turn
+        fil_rate = (st.filament_angle - self.last_fil) / turn
+        self.last_angle, self.last_fil, self.last_t = st.motor_angle, st.filament_angle, t
         ob = self.sw.observables(st)
         mode = detect_mode(ob["p_len_um"], ob["proj_um"], self.sw.p.torque_nnm,
                            winding_turns=ob["winding_turns"],
                            alongside_frac=ob["alongside_frac"])
         self.rows.append({"time_s": t, **{c: ob[c] for c in COLUMNS[1:7]},
                           "motor_rate_hz": rate, "p_len_um": ob["p_len_um"], "mode": mode,
-                          "winding_turns": ob["winding_turns"], "proj_um": ob["proj_um"]})
+                          "winding_turns": ob["winding_turns"], "proj_um": ob["proj_um"],
+                          "filament_rate_hz": fil_rate})
         if self.keep_states:
             self.states.append(st.copy())
 
@@ -427,8 +430,11 @@ def simulate_flexible(
     Returns
     -------
     DataFrame
-        ``time_s, x_um, y_um, z_um, axis_x, axis_y, axis_z, motor_rate_hz, p_len_um, mode``;
-        ``df.attrs["params"]`` holds every parameter and ``df.attrs["info"]`` the cost.
+        ``time_s, x_um, y_um, z_um, axis_x, axis_y, axis_z, motor_rate_hz, p_len_um, mode,
+        winding_turns, proj_um, filament_rate_hz`` (``motor_rate_hz``: first triad relative
+        to the body; ``filament_rate_hz``: best-fit turn rate of the helix past the hook and
+        taper about the body axis, relative to the body -- the two differ when the hook
+        slips); ``df.attrs["params"]`` holds every parameter and ``df.attrs["info"]`` the cost.
     """
     from .kernels import WATER_MU
 
