@@ -2,8 +2,9 @@
 
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/sim_flexible_physics.py [part ...]``
 with parts ``wrap pull critical critical_coarse paper converge cost`` (water) and
-``fig6 fig6_converge fig6_converge_fine hook_slip hook_stiff`` (the paper's table viscosity
-μ = 1e-4, where the Figure-6 result lives; see below).  Default: all (~2 h on 2 cores).
+``fig6 fig6_converge fig6_converge_fine hook_slip hook_stiff body_dense shear_low`` (the
+paper's table viscosity μ = 1e-4, where the Figure-6 result lives; see below).  Default:
+all (many hours on 2 cores; ``fig6`` alone is 2.6 h of CPU).
 Every part prints a table; the ``critical*`` parts also write
 ``$SIM_FLEXIBLE_OUT/sim_flexible_map_ds*.csv`` and ``.png`` (Figure-6D-style maps;
 default folder /tmp/sim_flexible).
@@ -287,6 +288,46 @@ def part_hook_stiff(duration: float = 0.8) -> None:
         show(r)
 
 
+def _extra(r: dict) -> None:
+    print(f"{'':>14} winding {r['winding']:.2f} turns; motor {r['motor_mean']:.2f} Hz, "
+          f"helix {r['fil_mean']:.2f} Hz (time means)", flush=True)
+
+
+def part_body_dense(duration: float = 0.8) -> None:
+    """The paper's body resolution (spacing 0.09 µm, 753 points) against the default 0.2 µm
+    (170 points, spacing > 2ε): the start of the τ = −4 run at Δs 0.0303 (hook slip), the
+    same run over 0.8 s, and four Δs 0.0714 outcomes of the map (two below threshold under
+    shear)."""
+    print(f"# body_dense: mu = {PAPER_MU:g}, body spacing 0.09 um, {duration} s")
+    print(HDR)
+    base = dict(mu=PAPER_MU, dt=1e-3, adaptive=True, dt_max=1e-2, duration=duration,
+                out=duration / 80, ds_um=0.0714, body_spacing_um=0.09)
+    jobs = [("ds.0303 0.15s", dict(base, torque_nnm=-4.0, ds_um=0.0303, duration=0.15,
+                                   out=0.0015)),
+            ("ds.0303", dict(base, torque_nnm=-4.0, ds_um=0.0303)),
+            ("t4 g0", dict(base, torque_nnm=-4.0)),
+            ("t3 g0", dict(base, torque_nnm=-3.0)),
+            ("t2 g50 p135", dict(base, torque_nnm=-2.0, shear_per_s=50.0, phase_deg=135)),
+            ("t2 g20 p90", dict(base, torque_nnm=-2.0, shear_per_s=20.0, phase_deg=90))]
+    for r in _pool(jobs):
+        show(r)
+        _extra(r)
+
+
+def part_shear_low(duration: float = 0.8) -> None:
+    """The below-threshold wrap under shear (τ = −2, γ = 50, φ = 135°): weaker torques at
+    Δs 0.0714 (is it passive folding?) and τ = −2 at Δs 0.05 (is it resolution?)."""
+    print(f"# shear_low: mu = {PAPER_MU:g}, gamma 50, phase 135, {duration} s")
+    print(HDR)
+    base = dict(mu=PAPER_MU, dt=1e-3, adaptive=True, dt_max=1e-2, duration=duration,
+                out=duration / 80, shear_per_s=50.0, phase_deg=135)
+    jobs = [(f"t{t:g} ds.0714", dict(base, torque_nnm=t, ds_um=0.0714)) for t in (-0.25, -1.0)]
+    jobs.append(("t-2 ds.05", dict(base, torque_nnm=-2.0, ds_um=0.05)))
+    for r in _pool(jobs):
+        show(r)
+        _extra(r)
+
+
 def part_converge(duration: float = 0.02) -> None:
     print(f"# convergence of the outcome: tau=-4, gamma=50, water, {duration} s")
     print(HDR)
@@ -319,7 +360,8 @@ def part_cost(n: int = 20) -> None:
 
 PARTS = {"fig6": part_fig6, "fig6_converge": part_fig6_converge,
          "fig6_converge_fine": part_fig6_converge_fine, "hook_slip": part_hook_slip,
-         "hook_stiff": part_hook_stiff,
+         "hook_stiff": part_hook_stiff, "body_dense": part_body_dense,
+         "shear_low": part_shear_low,
          "wrap": part_wrap, "pull": part_pull, "critical": part_critical,
          "critical_coarse": part_critical_coarse,
          "paper": part_paper, "converge": part_converge, "cost": part_cost}

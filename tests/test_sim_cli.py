@@ -145,3 +145,20 @@ def test_flexible_single_run_table_and_sidecar(tmp_path):
     assert table["mode"].iloc[0] == "pull" and np.isclose(table["time_s"].iloc[-1], 3e-4)
     side = json.loads(out.with_suffix(".json").read_text())
     assert side["model"] == "flexible" and side["ds_um"] == 0.0714 and side["steps"] > 0
+
+
+def test_flexible_spacing_sets_the_body_points(tmp_path):
+    """--spacing reaches the flexible body (default 0.2 µm there, 0.09 for the rigid model)."""
+    sides = {}
+    for extra in ([], ["--spacing", "0.3"]):
+        out = tmp_path / f"flex{len(extra)}.csv"
+        res = CliRunner().invoke(simulate, ["--flexible", "--mode", "pull", "--shear", "0",
+                                            "--duration", "0.0002", "--fps", "10000",
+                                            *extra, "--out", str(out)])
+        assert res.exit_code == 0, res.output
+        sides[len(extra)] = json.loads(out.with_suffix(".json").read_text())["params"]
+    assert sides[0]["body_spacing_um"] == 0.2 and sides[2]["body_spacing_um"] == 0.3
+    bad = CliRunner().invoke(simulate, ["--flexible", "--spacing", "0", "--out",
+                                        str(tmp_path / "x.csv")])
+    assert bad.exit_code == 2 and "--spacing" in bad.output
+    assert not (tmp_path / "x.csv").exists()

@@ -11,6 +11,7 @@ import click
 import numpy as np
 import pandas as pd
 
+from .flexible import BODY_SPACING_UM as FLEX_BODY_SPACING_UM
 from .flexible import DEFAULT_DS_UM
 from .geometry import DEFAULT_EPS_UM, DEFAULT_SPACING_UM, make_swimmer
 from .kernels import WATER_MU
@@ -124,7 +125,7 @@ def run_rigid(
 
 
 def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
-               ds_um: float, out_dt: float, out: Path) -> None:
+               ds_um: float, body_spacing_um: float, out_dt: float, out: Path) -> None:
     """``--flexible --sweep``: a grid of flexible runs, final modes table and map."""
     from .steppers import critical_torque, parse_grid, sweep
 
@@ -136,6 +137,7 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
         raise click.BadParameter("must be >= 1", param_hint="--workers")
     table = sweep(grid, workers=workers, out_csv=out, out_png=out.with_suffix(".png"),
                   duration_s=duration, mu=viscosity, ds_um=ds_um,
+                  body_spacing_um=body_spacing_um,
                   output_interval_s=min(out_dt, duration / 20))
     click.echo(f"wrote {out} ({len(table)} grid points) and {out.with_suffix('.png')}",
                err=True)
@@ -164,8 +166,10 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
 @click.option("--viscosity", type=float, default=WATER_MU, show_default=True,
               help="Viscosity in g/(µm·s); water = 1e-6. The paper's table gives 1e-4, at "
               "which its Figure-6 shear rates act 100x more strongly (only γμ/τ matters).")
-@click.option("--spacing", type=float, default=DEFAULT_SPACING_UM, show_default=True,
-              help="Point spacing on the body (µm); the filament uses half of it.")
+@click.option("--spacing", type=float, default=None, metavar="UM",
+              help=f"Point spacing on the body (µm). Rigid model: default {DEFAULT_SPACING_UM:g}, "
+              f"the filament uses half of it. --flexible: default {FLEX_BODY_SPACING_UM:g} "
+              "(170 points); 0.09 gives the paper's ~770 points, ~3x dearer.")
 @click.option("--fps", type=float, default=100.0, show_default=True,
               help="Output sampling rate (1/s), also used by --as-frames.")
 @click.option("--dt", type=float, default=None,
@@ -188,6 +192,8 @@ def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, f
     from bacttrack._io import write_csv, write_json  # local: keeps the module import light
 
     tau = DEFAULT_TORQUE_NNM[mode] if torque is None else torque
+    if spacing is None:
+        spacing = FLEX_BODY_SPACING_UM if flexible else DEFAULT_SPACING_UM
     _check_params(mode, tau, shear, duration, viscosity, phases, fps, spacing)
     if dt is not None and not (np.isfinite(dt) and dt > 0):
         raise click.BadParameter("must be positive", param_hint="--dt")
@@ -199,7 +205,7 @@ def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, f
         if not flexible:
             raise click.UsageError("--sweep needs --flexible")
         _run_sweep(sweep_spec, workers=workers, duration=duration, viscosity=viscosity,
-                   ds_um=ds_um, out_dt=1.0 / fps, out=Path(out))
+                   ds_um=ds_um, body_spacing_um=spacing, out_dt=1.0 / fps, out=Path(out))
         return
     if flexible:
         try:
@@ -213,7 +219,7 @@ def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, f
             try:
                 tb = sim_flex(torque_nnm=tau, shear_per_s=shear, phase_deg=float(ph),
                               duration_s=duration, mu=viscosity, ds_um=ds_um,
-                              output_interval_s=1.0 / fps)
+                              body_spacing_um=spacing, output_interval_s=1.0 / fps)
             except unstable as exc:
                 raise click.ClickException(f"simulation failed: {exc}") from exc
             if phases is not None:

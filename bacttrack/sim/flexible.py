@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import solve_triangular
 
 from . import kernels as kn
 from .rod import (
@@ -81,6 +82,7 @@ __all__ = [
 BODY_LENGTH = 2.2
 BODY_WIDTH = 0.9
 WRAP_DISTANCE_UM = 1.1
+BODY_SPACING_UM = 0.2  # 170 points; 0.09 gives the paper's ~770 (3-5x dearer, same outcomes)
 DEFAULT_DS_UM = 0.0714  # hook of 2 hinges; the coarsest spacing whose outcome agrees with 0.05
 REP_STRENGTH = 1.0 / DEFAULT_DS_UM  # nN/µm²: 1 nN/µm per node at the default spacing
 WIND_MARGIN_UM = 0.3
@@ -163,7 +165,10 @@ class FlexibleParams:
     with_body : bool
         Include the cell body (False: a free rod, for tests).
     body_spacing_um : float
-        Body surface point spacing.
+        Body surface point spacing (µm).  The default 0.2 gives 170 points, wider than 2ε,
+        so the body is hydrodynamically leaky; 0.09 gives the paper's ~770 points.  The
+        pull/wrapped outcome of the cases in ``benchmarks/sim_flexible_physics.py
+        body_dense`` is the same at both, and 0.09 costs 3-5x more.
     axis0 : tuple
         Initial body axis (flagellated pole -> free pole), lab frame.
     center0 : tuple
@@ -195,7 +200,7 @@ class FlexibleParams:
     with_body: bool = True
     body_length_um: float = BODY_LENGTH
     body_width_um: float = BODY_WIDTH
-    body_spacing_um: float = 0.2
+    body_spacing_um: float = BODY_SPACING_UM
     axis0: tuple[float, float, float] = (0.0, 1.0, 0.0)
     center0: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rep_strength: float = REP_STRENGTH
@@ -306,6 +311,9 @@ class FlexibleSwimmer:
             nb = self.zb.shape[0]
             a = kn.stokeslet_matrix(self.zb, self.zb, eps=self.eps, mu=self.mu)
             self.ainv_b = np.linalg.inv(a)
+            # Cholesky factor: bfᵀA⁻¹bf = CᵀC with C = L⁻¹bf, one triangular solve per step
+            # (half the flops of a dense product; it matters with the paper's ~770 points)
+            self.chol_b = np.linalg.cholesky(0.5 * (a + a.T))
             kb = np.zeros((3 * nb, 6))
             for k in range(nb):
                 kb[3 * k:3 * k + 3, 0:3] = np.eye(3)
@@ -317,6 +325,7 @@ class FlexibleSwimmer:
             r6 = kb.T @ self.ainv_b @ kb
             self.r6inv_b = np.linalg.inv(0.5 * (r6 + r6.T))
             self.ainv_k_b = self.ainv_b @ kb
+            self.lk_b = solve_triangular(self.chol_b, kb, lower=True)
         else:
             self.zb = np.zeros((0, 3))
 
@@ -446,15 +455,15 @@ class FlexibleSwimmer:
         bf[:, i0:] = kn.rotlet_matrix(b, xm, eps=eps, mu=mu)
         rt = s.r
         bf_b = np.einsum("ji,bjf->bif", rt, bf.reshape(nb, 3, self.nf)).reshape(3 * nb, self.nf)
-        w_b = self.ainv_b @ bf_b
-        y_b = self.k_b.T @ w_b  # (6, nf) body-frame
+        c_b = solve_triangular(self.chol_b, bf_b, lower=True, check_finite=False)
+        y_b = self.lk_b.T @ c_b  # (6, nf) body-frame
         rot6 = np.zeros((6, 6))
         rot6[:3, :3] = rt
         rot6[3:, 3:] = rt
         r6inv = rot6 @ self.r6inv_b @ rot6.T
         y = rot6 @ y_b
         big = np.empty((self.ndof, self.ndof))
-        big[: self.nf, : self.nf] = m - bf_b.T @ w_b + y.T @ r6inv @ y
+        big[: self.nf, : self.nf] = m - c_b.T @ c_b + y.T @ r6inv @ y
         big[: self.nf, self.nf:] = y.T @ r6inv
         big[self.nf:, : self.nf] = r6inv @ y
         big[self.nf:, self.nf:] = r6inv
