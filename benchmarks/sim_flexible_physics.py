@@ -2,9 +2,9 @@
 
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/sim_flexible_physics.py [part ...]``
 with parts ``wrap pull critical critical_coarse paper converge cost`` (water) and
-``fig6 fig6_converge fig6_converge_fine hook_slip hook_stiff body_dense shear_low`` (the
-paper's table viscosity μ = 1e-4, where the Figure-6 result lives; see below).  Default:
-all (many hours on 2 cores; ``fig6`` alone is 2.6 h of CPU).
+``fig6 fig6_converge fig6_converge_fine hook_slip hook_stiff hook_stiff_map body_dense
+shear_low`` (the paper's table viscosity μ = 1e-4, where the Figure-6 result lives; see
+below).  Default: all (many hours on 2 cores; ``fig6`` alone is 2.6 h of CPU).
 Every part prints a table; the ``critical*`` parts also write
 ``$SIM_FLEXIBLE_OUT/sim_flexible_map_ds*.csv`` and ``.png`` (Figure-6D-style maps;
 default folder /tmp/sim_flexible).
@@ -328,6 +328,20 @@ def part_shear_low(duration: float = 0.8) -> None:
         _extra(r)
 
 
+def part_hook_stiff_map(duration: float = 0.8) -> None:
+    """A small Figure-6D grid with the a/12.5 hook (Δs 0.0714): τ −2…−5 at γ = 0 (φ = 0)
+    and γ = 50 (φ = 0, 90, 180, 270), to compare with the a/25 map at the same points."""
+    OUT.mkdir(parents=True, exist_ok=True)
+    kw = dict(workers=2, duration_s=duration, mu=PAPER_MU, hook_factor=12.5,
+              output_interval_s=0.01)
+    cols = ["torque_nnm", "shear_per_s", "phase_deg", "mode", "winding_turns",
+            "first_wrapped_s", "wall_s"]
+    for shear, phases in ((0.0, [0.0]), (50.0, [0.0, 90.0, 180.0, 270.0])):
+        tab = sweep({"torque": [-2, -3, -4, -5], "shear": [shear], "phase": phases},
+                    out_csv=OUT / f"hook_stiff_map_g{shear:g}.csv", **kw)
+        print(tab[cols].to_string(index=False), flush=True)
+
+
 def part_converge(duration: float = 0.02) -> None:
     print(f"# convergence of the outcome: tau=-4, gamma=50, water, {duration} s")
     print(HDR)
@@ -361,6 +375,7 @@ def part_cost(n: int = 20) -> None:
 PARTS = {"fig6": part_fig6, "fig6_converge": part_fig6_converge,
          "fig6_converge_fine": part_fig6_converge_fine, "hook_slip": part_hook_slip,
          "hook_stiff": part_hook_stiff, "body_dense": part_body_dense,
+         "hook_stiff_map": part_hook_stiff_map,
          "shear_low": part_shear_low,
          "wrap": part_wrap, "pull": part_pull, "critical": part_critical,
          "critical_coarse": part_critical_coarse,
