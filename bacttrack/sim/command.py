@@ -169,7 +169,7 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
 @click.option("--spacing", type=float, default=None, metavar="UM",
               help=f"Point spacing on the body (µm). Rigid model: default {DEFAULT_SPACING_UM:g}, "
               f"the filament uses half of it. --flexible: default {FLEX_BODY_SPACING_UM:g} "
-              "(170 points); 0.09 gives the paper's ~770 points, ~3x dearer.")
+              "(170 points); 0.09 gives the paper's ~770 points, 3-5x dearer.")
 @click.option("--fps", type=float, default=100.0, show_default=True,
               help="Output sampling rate (1/s), also used by --as-frames.")
 @click.option("--dt", type=float, default=None,

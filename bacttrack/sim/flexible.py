@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import solve_triangular
+from scipy.linalg import cho_solve, solve_triangular
 
 from . import kernels as kn
 from .rod import (
@@ -310,10 +310,10 @@ class FlexibleSwimmer:
                                           params.body_spacing_um)
             nb = self.zb.shape[0]
             a = kn.stokeslet_matrix(self.zb, self.zb, eps=self.eps, mu=self.mu)
-            self.ainv_b = np.linalg.inv(a)
             # Cholesky factor: bfᵀA⁻¹bf = CᵀC with C = L⁻¹bf, one triangular solve per step
             # (half the flops of a dense product; it matters with the paper's ~770 points)
             self.chol_b = np.linalg.cholesky(0.5 * (a + a.T))
+            self.ainv_b = cho_solve((self.chol_b, True), np.eye(a.shape[0]))
             kb = np.zeros((3 * nb, 6))
             for k in range(nb):
                 kb[3 * k:3 * k + 3, 0:3] = np.eye(3)
@@ -322,10 +322,9 @@ class FlexibleSwimmer:
                     [[0, -z[2], z[1]], [z[2], 0, -z[0]], [-z[1], z[0], 0]]
                 )
             self.k_b = kb
-            r6 = kb.T @ self.ainv_b @ kb
-            self.r6inv_b = np.linalg.inv(0.5 * (r6 + r6.T))
-            self.ainv_k_b = self.ainv_b @ kb
             self.lk_b = solve_triangular(self.chol_b, kb, lower=True)
+            self.r6inv_b = np.linalg.inv(self.lk_b.T @ self.lk_b)  # (KᵀA⁻¹K)⁻¹
+            self.ainv_k_b = self.ainv_b @ kb
         else:
             self.zb = np.zeros((0, 3))
 
