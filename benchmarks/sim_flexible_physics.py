@@ -3,7 +3,7 @@
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/sim_flexible_physics.py [part ...]``
 with parts ``wrap pull critical critical_coarse paper converge cost`` (water) and
 ``fig6 fig6_converge fig6_converge_fine hook_slip hook_stiff hook_stiff_map body_dense
-shear_low`` (the paper's table viscosity μ = 1e-4, where the Figure-6 result lives; see
+shear_low local_drag`` (the paper's table viscosity μ = 1e-4, where the Figure-6 result lives; see
 below).  Default: all (many hours on 2 cores; ``fig6`` alone is 2.6 h of CPU).
 Every part prints a table; the ``critical*`` parts also write
 ``$SIM_FLEXIBLE_OUT/sim_flexible_map_ds*.csv`` and ``.png`` (Figure-6D-style maps;
@@ -342,6 +342,30 @@ def part_hook_stiff_map(duration: float = 0.8) -> None:
         print(tab[cols].to_string(index=False), flush=True)
 
 
+def part_local_drag(duration: float = 0.8) -> None:
+    """The paper's local drag terms (α₁, β, α₂ of its table, off by default) under the two
+    readings of their units: does the τ = −4 wrap come back at the paper's Δs 0.0303 with
+    the a/25 hook, and what happens to the Δs 0.0714 outcomes?"""
+    from bacttrack.sim.flexible import local_drag
+
+    print(f"# local_drag: mu = {PAPER_MU:g}, {duration} s")
+    print(HDR)
+    base = dict(mu=PAPER_MU, dt=1e-3, adaptive=True, dt_max=1e-2, duration=duration,
+                out=duration / 80, ds_um=0.0714, torque_nnm=-4.0)
+    den, node = local_drag("density", mu=PAPER_MU), local_drag("node", mu=PAPER_MU)
+    jobs = [("ds.0303 dens", dict(base, ds_um=0.0303, **den)),
+            ("t4 g0 dens", dict(base, **den)),
+            ("t4 g0 node", dict(base, **node)),
+            ("t3 g0 dens", dict(base, torque_nnm=-3.0, **den)),
+            ("t2 g0 dens", dict(base, torque_nnm=-2.0, **den)),
+            ("t2 g50 p135 dens", dict(base, torque_nnm=-2.0, shear_per_s=50.0, phase_deg=135,
+                                      **den))]
+    for (label, _), r in zip(jobs, _pool(jobs), strict=True):
+        r["label"] = label
+        show(r)
+        _extra(r)
+
+
 def part_converge(duration: float = 0.02) -> None:
     print(f"# convergence of the outcome: tau=-4, gamma=50, water, {duration} s")
     print(HDR)
@@ -376,7 +400,7 @@ PARTS = {"fig6": part_fig6, "fig6_converge": part_fig6_converge,
          "fig6_converge_fine": part_fig6_converge_fine, "hook_slip": part_hook_slip,
          "hook_stiff": part_hook_stiff, "body_dense": part_body_dense,
          "hook_stiff_map": part_hook_stiff_map,
-         "shear_low": part_shear_low,
+         "shear_low": part_shear_low, "local_drag": part_local_drag,
          "wrap": part_wrap, "pull": part_pull, "critical": part_critical,
          "critical_coarse": part_critical_coarse,
          "paper": part_paper, "converge": part_converge, "cost": part_cost}

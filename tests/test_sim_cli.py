@@ -162,3 +162,31 @@ def test_flexible_spacing_sets_the_body_points(tmp_path):
                                         str(tmp_path / "x.csv")])
     assert bad.exit_code == 2 and "--spacing" in bad.output
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_flexible_local_drag_reaches_the_model(tmp_path):
+    """--local-drag density puts the paper's α₁, β, α₂ (scaled to the viscosity) into the
+    run and its sidecar; without --flexible it is a usage error with no file written."""
+    out = tmp_path / "drag.csv"
+    res = CliRunner().invoke(simulate, ["--flexible", "--mode", "pull", "--shear", "0",
+                                        "--viscosity", "1e-4", "--local-drag", "density",
+                                        "--duration", "0.002", "--fps", "5000",
+                                        "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    side = json.loads(out.with_suffix(".json").read_text())
+    assert side["local_drag"] == "density"
+    assert np.isclose(side["params"]["alpha1_g_per_um_s"], 1.3221e-4)  # the paper's table
+    assert np.isclose(side["params"]["alpha2_g_per_s"], 4.0e-6)
+    plain = tmp_path / "plain.csv"
+    res = CliRunner().invoke(simulate, ["--flexible", "--mode", "pull", "--shear", "0",
+                                        "--viscosity", "1e-4", "--duration", "0.002",
+                                        "--fps", "5000", "--out", str(plain)])
+    assert res.exit_code == 0, res.output
+    assert json.loads(plain.with_suffix(".json").read_text())["params"][
+        "alpha1_g_per_um_s"] is None
+    a, b = pd.read_csv(out), pd.read_csv(plain)
+    assert not np.allclose(a["motor_rate_hz"], b["motor_rate_hz"], rtol=1e-3)
+    bad = CliRunner().invoke(simulate, ["--local-drag", "node", "--out",
+                                        str(tmp_path / "x.csv")])
+    assert bad.exit_code == 2 and "--local-drag" in bad.output
+    assert not (tmp_path / "x.csv").exists()

@@ -287,3 +287,98 @@ def test_stiff_hook_passes_the_motor_turn_on_to_the_filament():
     motor, fil = df["motor_rate_hz"].iloc[-1], df["filament_rate_hz"].iloc[-1]
     assert motor < -100  # clockwise, a few hundred Hz in water
     assert fil == pytest.approx(motor, rel=0.02)
+
+
+# ---------------------------------------------------------------- the paper's local drag
+ALPHA1 = 1.3221e-4  # the paper's table value, read per unit length
+
+
+@pytest.mark.parametrize("ds", [0.25, 0.1])
+def test_local_drag_adds_the_papers_slip_velocity(ds):
+    """Ẋ = u − f/α₁ (paper's Eq. "update"): a uniform force density on a free rod moves it
+    faster by exactly density/α₁ at any Δs; ω gains n₃/β about D³ only."""
+    geo = dict(TINY, ds_um=ds, with_body=False, mu=1e-4)
+    plain = FlexibleSwimmer(FlexibleParams(**geo))
+    slip = FlexibleSwimmer(FlexibleParams(**geo, alpha1_g_per_um_s=ALPHA1,
+                                          beta_g_um_per_s=2 * ALPHA1))
+    s = plain.initial_state()
+    n = plain.n
+    dens = np.array([0.3, -0.2, 0.5])  # nN/µm on the fluid
+    phi = np.zeros(plain.ndof)
+    phi[: 3 * n] = np.tile(dens * ds, n)
+    dv = (slip.velocity(s, phi) - plain.velocity(s, phi))[: 3 * n].reshape(n, 3)
+    assert np.allclose(dv, dens / ALPHA1, rtol=1e-12, atol=0)
+    # torque density: axial part slips, the perpendicular part does not
+    d3 = s.q[:, :, 2]
+    perp = np.cross(d3, [0.0, 0.0, 1.0])
+    tq = (0.7 * d3 + 0.4 * perp) * ds
+    phi = np.zeros(plain.ndof)
+    phi[3 * n:] = tq.ravel()
+    dw = (slip.velocity(s, phi) - plain.velocity(s, phi))[3 * n:].reshape(n - 1, 3)
+    assert np.allclose(dw, 0.7 * d3 / (2 * ALPHA1), rtol=1e-10, atol=1e-9 * 0.7 / ALPHA1)
+    m, _ = slip.mobility(s)
+    assert np.allclose(m, m.T) and np.linalg.eigvalsh(m).min() > 0
+
+
+def test_body_slip_is_per_unit_area_at_any_body_resolution():
+    """α₂ is per point of the paper's 770-point body: when slip dominates, the body's
+    translational mobility tends to 1/(770 α₂) whatever the number of points."""
+    alpha2 = 1e-9  # tiny: slip mobility 1e9/770 >> hydrodynamic ~1e3
+    mob = []
+    for spacing in (0.35, 0.25):
+        sw = FlexibleSwimmer(FlexibleParams(**{**TINY, "body_spacing_um": spacing},
+                                            mu=1e-4, alpha2_g_per_s=alpha2))
+        mob.append((sw.zb.shape[0], np.diag(sw.r6inv_b)[:3]))
+    assert mob[0][0] != mob[1][0]
+    for _, m in mob:
+        assert np.allclose(m, 1.0 / (770 * alpha2), rtol=0.01)
+
+
+def test_local_drag_stable_scheme_agrees_with_explicit():
+    from bacttrack.sim.flexible import local_drag
+
+    p = _tiny(mu=1e-4, **local_drag("density", mu=1e-4))
+    sw = FlexibleSwimmer(p)
+    s0 = sw.initial_state()
+    dt_e = 0.5 * stable_explicit_dt(sw, s0)
+    s = s0
+    for _ in range(400):
+        s = explicit_step(sw, s, dt_e)
+    ref = s
+    s = s0
+    for _ in range(10):
+        s = semi_implicit_step(sw, s, 40 * dt_e, theta=0.5)
+    disp = np.linalg.norm(ref.x - s0.x)
+    assert np.linalg.norm(s.x - ref.x) < AGREE_RTOL * disp
+    # and the slip changes the motion by much more than that tolerance
+    plain = FlexibleSwimmer(_tiny(mu=1e-4))
+    s = s0
+    for _ in range(10):
+        s = semi_implicit_step(plain, s, 40 * dt_e, theta=0.5)
+    assert np.linalg.norm(s.x - ref.x) > 5 * AGREE_RTOL * disp
+
+
+@pytest.mark.parametrize("name", ["alpha1_g_per_um_s", "beta_g_um_per_s", "alpha2_g_per_s"])
+def test_local_drag_rejects_non_positive(name):
+    with pytest.raises(ValueError, match=name):
+        FlexibleParams(**{name: 0.0})
+
+
+def test_local_drag_scales_with_viscosity():
+    """Like every drag, the coefficients scale with μ, so the exact viscosity scaling of
+    the model (a run at μ is a run at 10μ with γ/10 and 10t) survives the slip terms."""
+    from bacttrack.sim.flexible import LOCAL_DRAG_READINGS, local_drag
+
+    assert local_drag("off", mu=1e-4) == {}
+    assert local_drag("density", mu=1e-4) == LOCAL_DRAG_READINGS["density"]
+    with pytest.raises(ValueError, match="reading"):
+        local_drag("dense", mu=1e-4)
+    a = run(_tiny(mu=1e-5, shear_per_s=40.0, **local_drag("density", mu=1e-5)),
+            duration_s=4e-3, dt_s=2e-4)[1]
+    b = run(_tiny(mu=1e-4, shear_per_s=4.0, **local_drag("density", mu=1e-4)),
+            duration_s=4e-2, dt_s=2e-3)[1]
+    assert np.abs(a.x - b.x).max() < 1e-6 and np.abs(a.c - b.c).max() < 1e-6
+    # unscaled coefficients break it
+    c = run(_tiny(mu=1e-4, shear_per_s=4.0, **local_drag("density", mu=1e-5)),
+            duration_s=4e-2, dt_s=2e-3)[1]
+    assert np.abs(a.x - c.x).max() > 1e-3

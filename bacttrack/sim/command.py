@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 from .flexible import BODY_SPACING_UM as FLEX_BODY_SPACING_UM
-from .flexible import DEFAULT_DS_UM
+from .flexible import DEFAULT_DS_UM, LOCAL_DRAG_READINGS, local_drag
 from .geometry import DEFAULT_EPS_UM, DEFAULT_SPACING_UM, make_swimmer
 from .kernels import WATER_MU
 from .rigid import RigidModel, SimulationError, integrate
@@ -125,7 +125,8 @@ def run_rigid(
 
 
 def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
-               ds_um: float, body_spacing_um: float, out_dt: float, out: Path) -> None:
+               ds_um: float, body_spacing_um: float, out_dt: float, out: Path,
+               drag: dict[str, float]) -> None:
     """``--flexible --sweep``: a grid of flexible runs, final modes table and map."""
     from .steppers import critical_torque, parse_grid, sweep
 
@@ -138,7 +139,7 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
     table = sweep(grid, workers=workers, out_csv=out, out_png=out.with_suffix(".png"),
                   duration_s=duration, mu=viscosity, ds_um=ds_um,
                   body_spacing_um=body_spacing_um,
-                  output_interval_s=min(out_dt, duration / 20))
+                  output_interval_s=min(out_dt, duration / 20), **drag)
     click.echo(f"wrote {out} ({len(table)} grid points) and {out.with_suffix('.png')}",
                err=True)
     ok = table[table["mode"] != "error"]
@@ -177,6 +178,12 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
 @click.option("--flexible", is_flag=True, help="Kirchhoff-rod flagellum (part 2).")
 @click.option("--ds", "ds_um", type=float, default=DEFAULT_DS_UM, show_default=True, metavar="UM",
               help="With --flexible: rod spacing Δs in µm (the paper's 0.0303 is ~45x dearer).")
+@click.option("--local-drag", "drag_reading", type=click.Choice(["off", *LOCAL_DRAG_READINGS]),
+              default="off", show_default=True,
+              help="With --flexible: the paper's local drag terms α₁, β, α₂. Its table's "
+              "units do not fit its equation: 'density' reads α₁, β per unit length (slip "
+              "~1.4x the filament's own mobility), 'node' per node at Δs 0.0303 (~4%). "
+              "Scaled by viscosity/1e-4.")
 @click.option("--sweep", "sweep_spec", default=None, metavar="GRID",
               help="With --flexible: a grid such as 'torque=-2,-3,-4;shear=0,20,50;phase=0' "
               "run in parallel; writes the table of final modes to --out and a map PNG.")
@@ -187,7 +194,7 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
 @click.option("--out", "out", type=click.Path(dir_okay=False), required=True,
               help="Output CSV (a FILE.json sidecar records every parameter).")
 def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, fps, dt,
-             flexible, ds_um, sweep_spec, workers, as_frames, out) -> None:
+             flexible, ds_um, drag_reading, sweep_spec, workers, as_frames, out) -> None:
     """Simulate a P. putida model swimmer (regularized Stokeslets) in shear flow."""
     from bacttrack._io import write_csv, write_json  # local: keeps the module import light
 
@@ -200,12 +207,16 @@ def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, f
     if not (np.isfinite(ds_um) and 0.02 <= ds_um <= 0.25):
         raise click.BadParameter(f"must be between 0.02 and 0.25 µm, got {ds_um:g}",
                                  param_hint="--ds")
+    if drag_reading != "off" and not flexible:
+        raise click.UsageError("--local-drag needs --flexible")
+    drag = local_drag(drag_reading, mu=viscosity)
     phase_list = [phase] if phases is None else list(phase + 360.0 * np.arange(phases) / phases)
     if sweep_spec is not None:
         if not flexible:
             raise click.UsageError("--sweep needs --flexible")
         _run_sweep(sweep_spec, workers=workers, duration=duration, viscosity=viscosity,
-                   ds_um=ds_um, body_spacing_um=spacing, out_dt=1.0 / fps, out=Path(out))
+                   ds_um=ds_um, body_spacing_um=spacing, out_dt=1.0 / fps, out=Path(out),
+                   drag=drag)
         return
     if flexible:
         try:
@@ -219,7 +230,7 @@ def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, f
             try:
                 tb = sim_flex(torque_nnm=tau, shear_per_s=shear, phase_deg=float(ph),
                               duration_s=duration, mu=viscosity, ds_um=ds_um,
-                              body_spacing_um=spacing, output_interval_s=1.0 / fps)
+                              body_spacing_um=spacing, output_interval_s=1.0 / fps, **drag)
             except unstable as exc:
                 raise click.ClickException(f"simulation failed: {exc}") from exc
             if phases is not None:
@@ -228,7 +239,8 @@ def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, f
         table = pd.concat(tables, ignore_index=True)
         info = {"model": "flexible", "mode": mode, "torque_nnm": tau, "shear_per_s": shear,
                 "phases_deg": phase_list, "duration_s": duration, "viscosity_g_um_s": viscosity,
-                "ds_um": ds_um, "params": tables[0].attrs.get("params", {}),
+                "ds_um": ds_um, "local_drag": drag_reading,
+                "params": tables[0].attrs.get("params", {}),
                 "steps": int(sum(tb.attrs["info"]["steps"] for tb in tables)),
                 "wall_time_total_s": float(sum(tb.attrs["info"]["wall_s"] for tb in tables))}
     else:

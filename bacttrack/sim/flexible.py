@@ -21,13 +21,19 @@ Model (supplementary "Mathematical framework" of the paper, with the changes sta
   from the body surface, energy Δs·k (d₀ − d)³/(3d₀) per node for distance d < d₀, with the
   reaction on the body.  The Δs weight makes it the quadrature of the paper's force
   *density* ∫ f^r ds, so the repulsion per unit length does not change with the spacing.
-* **Equations of motion** (paper's Eq. "update" without the optional local drag terms):
+* **Equations of motion** (paper's Eq. "update"; its local drag terms are off by default):
   Ẋ = u(X), Ḋʲ = w × Dʲ with u, w = ½∇×u from the regularized Stokeslets of all point
   forces and the rotlets of all point torques (kernels of :mod:`bacttrack.sim.kernels`,
   one ε), plus the background shear u∞ = (0, γz, 0), w∞ = (−γ/2, 0, 0).
   The body moves rigidly with the velocity from the same linear problem.  All of this is
   one symmetric linear map q̇ = 𝓜(q) Φ(q) + v∞(q) from the generalised forces Φ to the
   generalised velocities (:meth:`FlexibleSwimmer.mobility`).
+* **Local drag** (optional, ``alpha1_g_per_um_s`` …): the paper's slip terms −f/α₁,
+  −(n₃/β)D³ and −F_b/α₂ add the diagonal blocks 1/(α₁Δs) per node, D³D³ᵀ/(βΔs) per edge
+  and 1/α₂ per body point to 𝓜, which stays symmetric positive definite.  The table's
+  units for α₁, α₂, β do not fit the equation; ``LOCAL_DRAG_READINGS`` holds the two
+  readings that do ("density": α₁, β per unit length, slip ≈ 1.4× the filament's own
+  translational mobility; "node": per node at Δs = 0.0303, ≈ 4 %).
 
 Viscosity scaling.  Every force (elastic, motor, repulsion) is independent of μ and every
 velocity of 𝓜Φ is ∝ 1/μ, so a run at (μ, γ, t) is exactly a water run at
@@ -70,6 +76,8 @@ from .rod import (
 
 __all__ = [
     "FlexibleParams",
+    "LOCAL_DRAG_READINGS",
+    "local_drag",
     "SwimmerState",
     "FlexibleSwimmer",
     "body_surface_points",
@@ -89,6 +97,32 @@ WIND_MARGIN_UM = 0.3
 WIND_RADIUS_UM = 1.6
 WRAP_MIN_TURNS = 0.5
 WRAP_MIN_ALONGSIDE = 0.3
+# The paper's local drag coefficients (table) and its body resolution.  The table's units
+# do not fit its equation of motion; LOCAL_DRAG_READINGS gives the two readings that do.
+ALPHA1_PAPER = 1.3221e-4
+ALPHA2_PAPER = 4.0e-6
+BETA_PAPER = 1.3221e-4
+N_BODY_PAPER = 770
+LOCAL_DRAG_READINGS = {
+    # α₁ g/(µm·s) and β g·µm/s per unit length (densities), α₂ g/s per body point
+    "density": {"alpha1_g_per_um_s": ALPHA1_PAPER, "beta_g_um_per_s": BETA_PAPER,
+                "alpha2_g_per_s": ALPHA2_PAPER},
+    # α₁ g/s per node and β g·µm²/s per edge at the paper's Δs (so ×1/Δs per unit length)
+    "node": {"alpha1_g_per_um_s": ALPHA1_PAPER / DS_PAPER,
+             "beta_g_um_per_s": BETA_PAPER / DS_PAPER, "alpha2_g_per_s": ALPHA2_PAPER},
+}
+PAPER_MU = 1e-4  # the viscosity of the table the coefficients belong to
+
+
+def local_drag(reading: str, *, mu: float) -> dict[str, float]:
+    """The paper's local drag coefficients under ``reading`` ("off", "density" or "node"),
+    scaled by μ/1e-4 like every drag coefficient, as :class:`FlexibleParams` keywords."""
+    if reading == "off":
+        return {}
+    if reading not in LOCAL_DRAG_READINGS:
+        raise ValueError(f"reading must be 'off' or one of {sorted(LOCAL_DRAG_READINGS)}, "
+                         f"got {reading!r}")
+    return {k: v * mu / PAPER_MU for k, v in LOCAL_DRAG_READINGS[reading].items()}
 
 
 def body_surface_points(length: float, width: float, spacing: float) -> NDArray[np.float64]:
@@ -180,6 +214,12 @@ class FlexibleParams:
         Repulsion range d₀.
     rep_start_um : float
         Arc length from the motor below which no repulsion acts (the paper's L').
+    alpha1_g_per_um_s, beta_g_um_per_s, alpha2_g_per_s : float or None
+        The paper's local drag (Eq. "update"), ``None`` = off (default): the filament slips
+        past the fluid at −f/α₁ (f the force density on the rod), its triads spin about D³
+        at −n₃/β, and each body point slips at −F/α₂.  α₂ is per point of the paper's
+        770-point body and is rescaled to this body's point count (same slip per unit
+        area).  See ``LOCAL_DRAG_READINGS`` for the paper's values.
     """
 
     torque_nnm: float = -2.0
@@ -206,6 +246,15 @@ class FlexibleParams:
     rep_strength: float = REP_STRENGTH
     rep_range_um: float = 0.1
     rep_start_um: float = 0.3
+    alpha1_g_per_um_s: float | None = None
+    beta_g_um_per_s: float | None = None
+    alpha2_g_per_s: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("alpha1_g_per_um_s", "beta_g_um_per_s", "alpha2_g_per_s"):
+            v = getattr(self, name)
+            if v is not None and not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number or None (off), got {v!r}")
 
     @property
     def n_hook(self) -> int:
@@ -298,6 +347,9 @@ class FlexibleSwimmer:
         self.rep_first = int(np.ceil(params.rep_start_um / ds))
         self.k_rep = params.rep_strength * ds  # per node
         # nodes past the hook and the taper: the helix proper, whose rotation is counted
+        a1, be = params.alpha1_g_per_um_s, params.beta_g_um_per_s
+        self.slip_x = 0.0 if a1 is None else 1.0 / (a1 * ds)  # per node (point force f·Δs)
+        self.slip_spin = 0.0 if be is None else 1.0 / (be * ds)  # per edge, about D³
         self.distal_first = min(self.n - 2, params.n_hook + int(np.ceil(params.taper_um / ds)) + 1)
         rad = 0.5 * params.body_width_um
         self.body_rad = rad
@@ -310,6 +362,9 @@ class FlexibleSwimmer:
                                           params.body_spacing_um)
             nb = self.zb.shape[0]
             a = kn.stokeslet_matrix(self.zb, self.zb, eps=self.eps, mu=self.mu)
+            if params.alpha2_g_per_s is not None:
+                # slip per point for the paper's slip per unit area
+                a += np.eye(a.shape[0]) * (nb / (N_BODY_PAPER * params.alpha2_g_per_s))
             # Cholesky factor: bfᵀA⁻¹bf = CᵀC with C = L⁻¹bf, one triangular solve per step
             # (half the flops of a dense product; it matters with the paper's ~770 points)
             self.chol_b = np.linalg.cholesky(0.5 * (a + a.T))
@@ -445,6 +500,7 @@ class FlexibleSwimmer:
         m[:i0, i0:] = kn.rotlet_matrix(s.x, xm, eps=eps, mu=mu)
         m[i0:, :i0] = kn.rotlet_matrix(xm, s.x, eps=eps, mu=mu)
         m[i0:, i0:] = kn.dipole_angular_matrix(xm, xm, eps=eps, mu=mu)
+        self._add_slip(m, s)
         vf, ub = self._background(s, xm, b)
         if not self.p.with_body:
             return 0.5 * (m + m.T), vf
@@ -474,6 +530,25 @@ class FlexibleSwimmer:
         vinf[self.nf:] = r6inv @ yy
         return 0.5 * (big + big.T), vinf
 
+    def _add_slip(self, m: NDArray[np.float64], s: SwimmerState) -> None:
+        """Add the local drag (slip) mobilities to the filament block of ``m`` in place."""
+        i0 = 3 * self.n
+        if self.slip_x:
+            idx = np.arange(i0)
+            m[idx, idx] += self.slip_x
+        if self.slip_spin:
+            d3 = s.q[:, :, 2]
+            blk = self.slip_spin * d3[:, :, None] * d3[:, None, :]
+            for k in range(self.n - 1):
+                j = i0 + 3 * k
+                m[j:j + 3, j:j + 3] += blk[k]
+
+    def _slip_velocity(self, s: SwimmerState, f, tq):
+        ux = self.slip_x * f
+        d3 = s.q[:, :, 2]
+        wm = (self.slip_spin * np.sum(tq * d3, axis=1))[:, None] * d3
+        return ux, wm
+
     def velocity(self, s: SwimmerState, phi: NDArray[np.float64] | None = None,
                  *, return_body_forces: bool = False):
         """Matrix-free generalised velocity 𝓜Φ + v∞ (flat), optionally with the body's
@@ -491,6 +566,10 @@ class FlexibleSwimmer:
             s.x, xm, tq, eps=eps, mu=mu)
         wm = kn.stokeslet_angular_velocity(xm, s.x, f, eps=eps, mu=mu) + kn.dipole_angular_velocity(
             xm, xm, tq, eps=eps, mu=mu)
+        if self.slip_x or self.slip_spin:
+            sx, sw_ = self._slip_velocity(s, f, tq)
+            ux = ux + sx
+            wm = wm + sw_
         out = np.empty(self.ndof)
         g = np.zeros((0, 3))
         if self.p.with_body:
