@@ -345,25 +345,35 @@ def part_hook_stiff_map(duration: float = 0.8) -> None:
 def part_local_drag(duration: float = 0.8) -> None:
     """The paper's local drag terms (α₁, β, α₂ of its table, off by default) under the two
     readings of their units: does the τ = −4 wrap come back at the paper's Δs 0.0303 with
-    the a/25 hook, and what happens to the Δs 0.0714 outcomes?"""
+    the a/25 hook, and what happens to the Δs 0.0714 outcomes (still fluid and γ = 50)?
+    Rows are printed as runs finish (about 4 CPU-h in all; the Δs 0.0303 runs dominate)."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
     from bacttrack.sim.flexible import local_drag
 
     print(f"# local_drag: mu = {PAPER_MU:g}, {duration} s")
     print(HDR)
     base = dict(mu=PAPER_MU, dt=1e-3, adaptive=True, dt_max=1e-2, duration=duration,
                 out=duration / 80, ds_um=0.0714, torque_nnm=-4.0)
-    den, node = local_drag("density", mu=PAPER_MU), local_drag("node", mu=PAPER_MU)
-    jobs = [("ds.0303 dens", dict(base, ds_um=0.0303, **den)),
-            ("t4 g0 dens", dict(base, **den)),
-            ("t4 g0 node", dict(base, **node)),
-            ("t3 g0 dens", dict(base, torque_nnm=-3.0, **den)),
-            ("t2 g0 dens", dict(base, torque_nnm=-2.0, **den)),
-            ("t2 g50 p135 dens", dict(base, torque_nnm=-2.0, shear_per_s=50.0, phase_deg=135,
-                                      **den))]
-    for (label, _), r in zip(jobs, _pool(jobs), strict=True):
-        r["label"] = label
-        show(r)
-        _extra(r)
+    jobs = []
+    for reading in ("density", "node"):
+        drag = local_drag(reading, mu=PAPER_MU)
+        jobs.append((f"ds.0303 {reading}", dict(base, ds_um=0.0303, **drag)))
+        jobs += [(f"t{-t:g} g0 {reading}", dict(base, torque_nnm=t, **drag))
+                 for t in (-4.0, -3.0, -2.0)]
+        jobs += [(f"t2 g50 p{ph:g} {reading}", dict(base, torque_nnm=-2.0, shear_per_s=50.0,
+                                                     phase_deg=ph, **drag))
+                 for ph in (0.0, 90.0, 135.0, 180.0, 270.0)]
+    drag = local_drag("density", mu=PAPER_MU)
+    jobs += [(f"t3 g50 p{ph:g} density", dict(base, torque_nnm=-3.0, shear_per_s=50.0,
+                                               phase_deg=ph, **drag)) for ph in (0.0, 90.0, 180.0)]
+    with ProcessPoolExecutor(max_workers=2) as ex:
+        futs = {ex.submit(_job, j): j[0] for j in jobs}
+        for fut in as_completed(futs):
+            r = fut.result()
+            r["label"] = futs[fut]
+            show(r)
+            _extra(r)
 
 
 def part_converge(duration: float = 0.02) -> None:
