@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bacttrack.sim.flexible import FlexibleParams, FlexibleSwimmer
+from bacttrack.sim.flexible import PAPER_MU, FlexibleParams, FlexibleSwimmer
 from bacttrack.sim.steppers import (
     critical_torque,
     explicit_step,
@@ -176,9 +176,6 @@ def part_paper(duration: float = 0.8) -> None:
             for t, g in ((-2.0, 0.0), (-2.0, 50.0), (-4.0, 0.0), (-4.0, 50.0))]
     for r in _pool(jobs):
         show(r)
-
-
-PAPER_MU = 1e-4
 
 
 def part_fig6(duration: float = 0.8) -> None:

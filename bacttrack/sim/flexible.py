@@ -346,10 +346,10 @@ class FlexibleSwimmer:
         self.ndof = self.nf + (6 if params.with_body else 0)
         self.rep_first = int(np.ceil(params.rep_start_um / ds))
         self.k_rep = params.rep_strength * ds  # per node
-        # nodes past the hook and the taper: the helix proper, whose rotation is counted
         a1, be = params.alpha1_g_per_um_s, params.beta_g_um_per_s
         self.slip_x = 0.0 if a1 is None else 1.0 / (a1 * ds)  # per node (point force f·Δs)
         self.slip_spin = 0.0 if be is None else 1.0 / (be * ds)  # per edge, about D³
+        # nodes past the hook and the taper: the helix proper, whose rotation is counted
         self.distal_first = min(self.n - 2, params.n_hook + int(np.ceil(params.taper_um / ds)) + 1)
         rad = 0.5 * params.body_width_um
         self.body_rad = rad
@@ -538,12 +538,11 @@ class FlexibleSwimmer:
             m[idx, idx] += self.slip_x
         if self.slip_spin:
             d3 = s.q[:, :, 2]
-            blk = self.slip_spin * d3[:, :, None] * d3[:, None, :]
-            for k in range(self.n - 1):
-                j = i0 + 3 * k
-                m[j:j + 3, j:j + 3] += blk[k]
+            rows = i0 + 3 * np.arange(self.n - 1)[:, None, None] + np.arange(3)[:, None]
+            m[rows, rows.transpose(0, 2, 1)] += self.slip_spin * d3[:, :, None] * d3[:, None, :]
 
     def _slip_velocity(self, s: SwimmerState, f, tq):
+        """Matrix-free form of :meth:`_add_slip`: slip velocities of the nodes and edges."""
         ux = self.slip_x * f
         d3 = s.q[:, :, 2]
         wm = (self.slip_spin * np.sum(tq * d3, axis=1))[:, None] * d3
