@@ -2,7 +2,7 @@
 
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/sim_flexible_physics.py [part ...]``
 with parts ``wrap pull critical critical_coarse paper converge cost`` (water) and
-``fig6 fig6_converge fig6_converge_fine hook_slip hook_stiff hook_stiff_map body_dense
+``fig6 fig6_long fig6_converge fig6_converge_fine hook_slip hook_stiff hook_stiff_map body_dense
 shear_low local_drag`` (the paper's table viscosity μ = 1e-4, where the Figure-6 result lives; see
 below).  Default: all (many hours on 2 cores; ``fig6`` alone is 2.6 h of CPU).
 Every part prints a table; the ``critical*`` parts also write
@@ -373,6 +373,55 @@ def part_local_drag(duration: float = 0.8) -> None:
             _extra(r)
 
 
+def part_fig6_long(duration: float = 1.6) -> None:
+    """The map's cells that break the paper's picture, run twice as long (1.6 s): τ = −2 at
+    γ = 20 and 50 (all 8 phases; does the pull persist, do the single wraps hold?), the
+    phases that stay pull at |τ| ≥ 3.5 under shear (late wraps?) and τ = −2, −3 in still
+    fluid.  The same output interval as ``fig6`` makes the first 0.8 s step for step the
+    stored map's runs, so the 0.8-s rows are checked against
+    ``benchmarks/sim_flexible_fig6.csv``; modes are also reported at 1.2 s."""
+    import pandas as pd
+
+    from bacttrack.sim.steppers import final_rows
+
+    print(f"# fig6_long: mu = {PAPER_MU:g}, {duration} s (checkpoints 0.8, 1.2), ds 0.0714")
+    OUT.mkdir(parents=True, exist_ok=True)
+    phases = list(np.arange(8) * 45.0)
+    pts = [(-2.0, 50.0, p) for p in phases]
+    pts += [(-4.0, 50.0, 270.0), (-3.5, 50.0, 315.0)]
+    pts += [(-2.0, 20.0, p) for p in phases]
+    pts += [(-5.0, 20.0, 225.0)] + [(t, 20.0, p) for t in (-4.0, -3.5)
+                                     for p in (225.0, 270.0, 315.0)]
+    pts += [(-3.0, 0.0, 0.0), (-2.0, 0.0, 0.0)]
+    t0 = time.perf_counter()
+    tab = sweep(pts, workers=2, duration_s=duration, mu=PAPER_MU, output_interval_s=0.01,
+                checkpoints_s=(0.8, 1.2), out_csv=OUT / "sim_flexible_fig6_long.csv")
+    cols = ["torque_nnm", "shear_per_s", "phase_deg", "mode", "winding_turns",
+            "first_wrapped_s"]
+    wide = tab.pivot_table(index=["torque_nnm", "shear_per_s", "phase_deg"],
+                           columns="duration_s", values="mode", aggfunc="first")
+    wide.columns = [f"mode_{c:g}s" for c in wide.columns]
+    last = final_rows(tab).set_index(["torque_nnm", "shear_per_s", "phase_deg"])
+    wide["winding_1.6s"] = last["winding_turns"].round(2)
+    wide["first_wrapped_s"] = last["first_wrapped_s"]
+    wide["wall_s"] = last["wall_s"].round(0)
+    ref = Path(__file__).with_name("sim_flexible_fig6.csv")
+    if ref.exists():
+        r = pd.read_csv(ref).set_index(["torque_nnm", "shear_per_s", "phase_deg"])
+        at = tab[np.isclose(tab["duration_s"], 0.8)].set_index(
+            ["torque_nnm", "shear_per_s", "phase_deg"])
+        j = at.join(r[["mode", "winding_turns"]], rsuffix="_map", how="inner")
+        wide["map_0.8s"] = j["mode_map"]
+        dw = (j["winding_turns"] - j["winding_turns_map"]).abs()
+        print(f"# 0.8-s rows against the stored map: {int((j['mode'] == j['mode_map']).sum())}"
+              f"/{len(j)} modes equal, max |winding difference| {dw.max():.2g} turns")
+    print(wide.reset_index().to_string(index=False))
+    print(tab[cols + ["duration_s"]].groupby(["shear_per_s", "torque_nnm", "duration_s"])
+          ["mode"].agg(lambda m: f"{int((m == 'wrapped').sum())}/{len(m)} wrapped")
+          .to_string())
+    print(f"# wall {time.perf_counter() - t0:.0f} s")
+
+
 def part_converge(duration: float = 0.02) -> None:
     print(f"# convergence of the outcome: tau=-4, gamma=50, water, {duration} s")
     print(HDR)
@@ -403,7 +452,7 @@ def part_cost(n: int = 20) -> None:
               f"5e6 steps (0.1 s at dt 2e-8) = {c * 5e6 / 3600:.1f} h")
 
 
-PARTS = {"fig6": part_fig6, "fig6_converge": part_fig6_converge,
+PARTS = {"fig6": part_fig6, "fig6_long": part_fig6_long, "fig6_converge": part_fig6_converge,
          "fig6_converge_fine": part_fig6_converge_fine, "hook_slip": part_hook_slip,
          "hook_stiff": part_hook_stiff, "body_dense": part_body_dense,
          "hook_stiff_map": part_hook_stiff_map,

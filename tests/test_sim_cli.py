@@ -133,6 +133,28 @@ def test_flexible_sweep_writes_table_and_map(tmp_path):
     assert bad.exit_code == 2 and "spin" in bad.output
 
 
+def test_flexible_sweep_checkpoints(tmp_path):
+    import pandas as pd
+    from click.testing import CliRunner
+
+    from bacttrack.sim.command import simulate
+
+    out = tmp_path / "sweep.csv"
+    args = ["--flexible", "--sweep", "torque=-2;shear=0", "--duration", "0.0006",
+            "--workers", "1", "--fps", "10000"]
+    res = CliRunner().invoke(simulate, [*args, "--checkpoints", "0.0003", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    table = pd.read_csv(out)
+    assert sorted(table["duration_s"]) == [0.0003, 0.0006]
+    assert "(1 grid points)" in res.output
+    for bad in (["--checkpoints", "0.0006"], ["--checkpoints", "x"]):
+        r = CliRunner().invoke(simulate, [*args, *bad, "--out", str(tmp_path / "b.csv")])
+        assert r.exit_code == 2 and "--checkpoints" in r.output
+        assert not (tmp_path / "b.csv").exists()
+    r = CliRunner().invoke(simulate, ["--checkpoints", "0.1", "--out", str(tmp_path / "c.csv")])
+    assert r.exit_code == 2 and "--sweep" in r.output and not (tmp_path / "c.csv").exists()
+
+
 def test_flexible_single_run_table_and_sidecar(tmp_path):
     out = tmp_path / "flex.csv"
     res = CliRunner().invoke(simulate, ["--flexible", "--mode", "pull", "--shear", "0",

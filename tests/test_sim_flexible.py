@@ -127,6 +127,47 @@ def test_sweep_table_and_map(tmp_path):
     assert png.stat().st_size > 1000 and (tmp_path / "modes.csv").exists()
 
 
+def test_sweep_checkpoints_equal_shorter_runs():
+    """A checkpoint on the output grid reports what a run of that length reports: the
+    adaptive steps up to it are the same, so the rows agree to round-off."""
+    kw = dict(mu=1e-4, output_interval_s=1e-3, dt_s=1e-4, **TINY)
+    pts = [(-3.0, 20.0, 0.0), (-3.0, 20.0, 90.0)]
+    long = sweep(pts, workers=2, duration_s=6e-3, checkpoints_s=(3e-3,), **kw)
+    short = sweep(pts, workers=2, duration_s=3e-3, **kw)
+    assert sorted(long["duration_s"].unique()) == [3e-3, 6e-3]
+    cols = ["x_um", "y_um", "z_um", "winding_turns", "p_len_um"]
+    at = long[long["duration_s"] == 3e-3].reset_index(drop=True)
+    np.testing.assert_allclose(at[cols], short[cols], rtol=0, atol=1e-9)
+    end = long[long["duration_s"] == 6e-3].reset_index(drop=True)
+    assert np.abs(end["y_um"] - at["y_um"]).min() > 1e-4  # the run went on after it
+    assert list(at["phase_deg"]) == [0.0, 90.0]
+    with pytest.raises(ValueError, match="checkpoints_s"):
+        sweep(pts, workers=1, duration_s=6e-3, checkpoints_s=(-1.0,), **kw)
+    with pytest.raises(ValueError, match="grid points"):
+        sweep([(-3.0, 20.0)], workers=1, duration_s=6e-3, **kw)
+
+
+def test_critical_torque_per_duration():
+    import pandas as pd
+
+    from bacttrack.sim.steppers import critical_torque, final_rows
+
+    # short runs: nothing wraps at 3, all at 4; long runs: one phase already at 3
+    modes = {0.4: {3: "pp", 4: "ww"}, 0.8: {3: "pw", 4: "ww"}}
+    rows = [{"torque_nnm": -tq, "shear_per_s": 20.0, "phase_deg": 180.0 * i,
+             "duration_s": d, "mode": "wrapped" if m == "w" else "pull"}
+            for d, per in modes.items() for tq, ms in per.items() for i, m in enumerate(ms)]
+    tab = pd.DataFrame(rows)
+    crit = critical_torque(tab).set_index("duration_s")
+    assert crit.loc[0.4, "max_abs_torque_all_pull"] == 3.0
+    assert crit.loc[0.4, "min_abs_torque_any_wrapped"] == 4.0
+    assert np.isnan(crit.loc[0.8, "max_abs_torque_all_pull"])
+    assert crit.loc[0.8, "min_abs_torque_any_wrapped"] == 3.0
+    assert set(final_rows(tab)["duration_s"]) == {0.8}
+    one = critical_torque(final_rows(tab))
+    assert "duration_s" not in one and one["min_abs_torque_any_wrapped"].tolist() == [3.0]
+
+
 def _filament_state(sw, pb):
     """State with the filament past the hook at body-frame points ``pb`` (body as built)."""
     s = sw.initial_state()

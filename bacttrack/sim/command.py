@@ -124,9 +124,25 @@ def run_rigid(
     return table, info
 
 
+def _parse_times(text: str | None, *, duration: float) -> list[float]:
+    """``--checkpoints`` value: comma-separated times (s) within the run."""
+    if text is None:
+        return []
+    try:
+        times = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated times in s, got {text!r}",
+                                 param_hint="--checkpoints") from None
+    bad = [t for t in times if not (np.isfinite(t) and 0 < t < duration)]
+    if bad or not times:
+        raise click.BadParameter(f"times must lie between 0 and --duration {duration:g} s, "
+                                 f"got {text!r}", param_hint="--checkpoints")
+    return times
+
+
 def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
                ds_um: float, body_spacing_um: float, out_dt: float, out: Path,
-               drag: dict[str, float]) -> None:
+               drag: dict[str, float], checkpoints: list[float]) -> None:
     """``--flexible --sweep``: a grid of flexible runs, final modes table and map."""
     from .steppers import critical_torque, parse_grid, sweep
 
@@ -137,11 +153,11 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
     if workers < 1:
         raise click.BadParameter("must be >= 1", param_hint="--workers")
     table = sweep(grid, workers=workers, out_csv=out, out_png=out.with_suffix(".png"),
-                  duration_s=duration, mu=viscosity, ds_um=ds_um,
+                  checkpoints_s=checkpoints, duration_s=duration, mu=viscosity, ds_um=ds_um,
                   body_spacing_um=body_spacing_um,
                   output_interval_s=min(out_dt, duration / 20), **drag)
-    click.echo(f"wrote {out} ({len(table)} grid points) and {out.with_suffix('.png')}",
-               err=True)
+    n_pts = len(table) // (len(checkpoints) + 1) if checkpoints else len(table)
+    click.echo(f"wrote {out} ({n_pts} grid points) and {out.with_suffix('.png')}", err=True)
     ok = table[table["mode"] != "error"]
     if len(ok):
         click.echo("wrapping thresholds |τ| (nN·nm) per shear rate:\n"
@@ -189,12 +205,16 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
               "run in parallel; writes the table of final modes to --out and a map PNG.")
 @click.option("--workers", type=int, default=2, show_default=True,
               help="Processes for --sweep.")
+@click.option("--checkpoints", "checkpoints", default=None, metavar="S[,S...]",
+              help="With --sweep: also report each grid point's mode at these earlier "
+              "times, from the same runs (rows with duration_s = S).")
 @click.option("--as-frames", "as_frames", type=click.Path(file_okay=False), default=None,
               help="Also write DIR/frames.csv and DIR/runs.csv (projected, for `bacttrack stats`).")
 @click.option("--out", "out", type=click.Path(dir_okay=False), required=True,
               help="Output CSV (a FILE.json sidecar records every parameter).")
 def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, fps, dt,
-             flexible, ds_um, drag_reading, sweep_spec, workers, as_frames, out) -> None:
+             flexible, ds_um, drag_reading, sweep_spec, workers, checkpoints, as_frames,
+             out) -> None:
     """Simulate a P. putida model swimmer (regularized Stokeslets) in shear flow."""
     from bacttrack._io import write_csv, write_json  # local: keeps the module import light
 
@@ -211,12 +231,14 @@ def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, f
         raise click.UsageError("--local-drag needs --flexible")
     drag = local_drag(drag_reading, mu=viscosity)
     phase_list = [phase] if phases is None else list(phase + 360.0 * np.arange(phases) / phases)
+    if checkpoints is not None and sweep_spec is None:
+        raise click.UsageError("--checkpoints needs --sweep")
     if sweep_spec is not None:
         if not flexible:
             raise click.UsageError("--sweep needs --flexible")
         _run_sweep(sweep_spec, workers=workers, duration=duration, viscosity=viscosity,
                    ds_um=ds_um, body_spacing_um=spacing, out_dt=1.0 / fps, out=Path(out),
-                   drag=drag)
+                   drag=drag, checkpoints=_parse_times(checkpoints, duration=duration))
         return
     if flexible:
         try:

@@ -470,30 +470,44 @@ def final_mode(table: pd.DataFrame, *, tail: float = 0.1) -> str:
     return str(table["mode"].iloc[-n:].mode().iloc[0])
 
 
-def _sweep_one(job: dict[str, Any]) -> dict[str, Any]:
-    kw = dict(job)
-    base = {"torque_nnm": kw["torque_nnm"], "shear_per_s": kw["shear_per_s"],
-            "phase_deg": kw["phase_deg"]}
-    try:
-        df = simulate_flexible(**kw)
-    except Exception as exc:  # noqa: BLE001 - reported per grid point
-        nan = float("nan")
-        return {**base, "mode": "error", "p_len_um": nan, "winding_turns": nan,
-                "max_winding_turns": nan, "wrapped_fraction": nan, "first_wrapped_s": nan,
-                "x_um": nan, "y_um": nan, "z_um": nan, "wall_s": nan,
-                "error": str(exc).splitlines()[0]}
+def _outcome(df: pd.DataFrame) -> dict[str, Any]:
+    """Mode summary of one run (the samples of ``df``)."""
     last = df.iloc[-1]
     wrapped = df["mode"] == "wrapped"
     frac = float(wrapped.mean())
-    return {**base, "mode": final_mode(df), "p_len_um": float(last["p_len_um"]),
+    return {"mode": final_mode(df), "p_len_um": float(last["p_len_um"]),
             "winding_turns": float(last["winding_turns"]),
             "max_winding_turns": float(df["winding_turns"].max()),
             "wrapped_fraction": frac,
             "first_wrapped_s": float(df.loc[wrapped, "time_s"].min()) if frac > 0
             else float("nan"),
             "x_um": float(last["x_um"]), "y_um": float(last["y_um"]),
-            "z_um": float(last["z_um"]), "wall_s": float(df.attrs["info"]["wall_s"]),
-            "error": ""}
+            "z_um": float(last["z_um"])}
+
+
+def _sweep_one(job: dict[str, Any]) -> list[dict[str, Any]]:
+    kw = dict(job)
+    checkpoints = sorted(float(c) for c in kw.pop("checkpoints_s", ()))
+    base = {"torque_nnm": kw["torque_nnm"], "shear_per_s": kw["shear_per_s"],
+            "phase_deg": kw["phase_deg"]}
+    duration = float(kw.get("duration_s", 0.1))
+    try:
+        df = simulate_flexible(**kw)
+    except Exception as exc:  # noqa: BLE001 - reported per grid point
+        nan = float("nan")
+        return [{**base, "duration_s": duration, "mode": "error", "p_len_um": nan,
+                 "winding_turns": nan, "max_winding_turns": nan, "wrapped_fraction": nan,
+                 "first_wrapped_s": nan, "x_um": nan, "y_um": nan, "z_um": nan,
+                 "wall_s": nan, "error": str(exc).splitlines()[0]}]
+    wall = float(df.attrs["info"]["wall_s"])
+    rows = []
+    tol = 1e-9 * duration
+    for t in [c for c in checkpoints if c < duration - tol] + [duration]:
+        part = df[df["time_s"] <= t + tol]
+        if len(part) < 2:
+            continue
+        rows.append({**base, "duration_s": t, **_outcome(part), "wall_s": wall, "error": ""})
+    return rows
 
 
 def parse_grid(text: str) -> dict[str, list[float]]:
@@ -521,58 +535,89 @@ def sweep(
     workers: int = 2,
     out_csv: str | Path | None = None,
     out_png: str | Path | None = None,
+    checkpoints_s: tuple[float, ...] | list[float] = (),
     **kwargs: Any,
 ) -> pd.DataFrame:
     """Run a grid of flexible simulations in parallel processes.
 
     Parameters
     ----------
-    grid : dict
+    grid : dict or sequence of (torque, shear, phase)
         Keys ``torque``/``shear``/``phase`` (or the ``*_nnm``/``*_per_s``/``*_deg`` names)
-        to lists of values; missing keys use the single defaults (τ −4, γ 0, φ 0).
+        to lists of values, run as their product; missing keys use the single defaults
+        (τ −4, γ 0, φ 0).  Or an explicit list of ``(torque_nnm, shear_per_s, phase_deg)``
+        points.
     workers : int, optional
         Processes (``ProcessPoolExecutor``); 1 runs serially.
     out_csv, out_png : path, optional
-        Write the table of final modes and the Figure-6D-style map.
+        Write the table of final modes and the Figure-6D-style map (of the final modes).
+    checkpoints_s : sequence of float, optional
+        Earlier times (s) at which the mode is also reported, from the same runs: each
+        adds one row per grid point with ``duration_s`` set to it, summarised over the
+        samples up to that time.  The map of a short run is then read off a long one.
     **kwargs
         Passed to :func:`simulate_flexible` (``duration_s``, ``dt_s``, ``mu``, ``ds_um`` …).
 
     Returns
     -------
     DataFrame
-        One row per grid point: ``torque_nnm, shear_per_s, phase_deg, mode`` (the final
-        mode, :func:`final_mode`), ``p_len_um, winding_turns`` (at the end),
+        One row per grid point and reported time: ``torque_nnm, shear_per_s, phase_deg,
+        duration_s`` (the simulated time the row summarises), ``mode`` (:func:`final_mode`
+        over the samples up to ``duration_s``), ``p_len_um, winding_turns`` (at that time),
         ``max_winding_turns, wrapped_fraction`` (of the samples), ``first_wrapped_s,
         x_um, y_um, z_um`` (body centre at the end), ``wall_s, error``.
     """
-    g = {_GRID_KEYS[k]: list(v) for k, v in grid.items()}
-    torques = g.get("torque_nnm", [-4.0])
-    shears = g.get("shear_per_s", [0.0])
-    phases = g.get("phase_deg", [0.0])
-    jobs = [dict(kwargs, torque_nnm=t, shear_per_s=s, phase_deg=p)
-            for t, s, p in product(torques, shears, phases)]
+    if isinstance(grid, dict):
+        g = {_GRID_KEYS[k]: list(v) for k, v in grid.items()}
+        points = list(product(g.get("torque_nnm", [-4.0]), g.get("shear_per_s", [0.0]),
+                              g.get("phase_deg", [0.0])))
+    else:
+        points = [tuple(float(v) for v in pt) for pt in grid]
+        if any(len(pt) != 3 for pt in points):
+            raise ValueError("grid points must be (torque_nnm, shear_per_s, phase_deg)")
+        g = {"points": [list(pt) for pt in points]}
+    cps = [float(c) for c in checkpoints_s]
+    if any(not (np.isfinite(c) and c > 0) for c in cps):
+        raise ValueError(f"checkpoints_s must be positive times, got {list(checkpoints_s)}")
+    jobs = [dict(kwargs, torque_nnm=float(t), shear_per_s=float(s), phase_deg=float(p),
+                 checkpoints_s=cps)
+            for t, s, p in points]
     if workers <= 1 or len(jobs) == 1:
         res = [_sweep_one(j) for j in jobs]
     else:
         with ProcessPoolExecutor(max_workers=workers) as ex:
             res = list(ex.map(_sweep_one, jobs))
-    table = pd.DataFrame(res)
+    table = pd.DataFrame([row for rows in res for row in rows])
     table.attrs["params"] = {k: v for k, v in kwargs.items()}
     if out_csv is not None:
         table.to_csv(out_csv, index=False)
         Path(str(out_csv) + ".json").write_text(json.dumps(
-            {"grid": g, **{k: v for k, v in kwargs.items()
-                           if isinstance(v, (int, float, str, bool, type(None)))}}, indent=1))
+            {"grid": g, "checkpoints_s": cps,
+             **{k: v for k, v in kwargs.items()
+                if isinstance(v, (int, float, str, bool, type(None)))}}, indent=1))
     if out_png is not None:
         plot_mode_map(table, out_png)
     return table
 
 
+def final_rows(table: pd.DataFrame) -> pd.DataFrame:
+    """The rows of a sweep table at its longest ``duration_s`` (all rows if it has none)."""
+    if "duration_s" not in table or table.empty:
+        return table
+    return table[np.isclose(table["duration_s"], table["duration_s"].max())]
+
+
 def mode_summary(table: pd.DataFrame) -> pd.DataFrame:
-    """Per (|τ|, γ): ``wrapped`` if all phases wrap, ``pull`` if none, else ``either``."""
+    """Per (|τ|, γ): ``wrapped`` if all phases wrap, ``pull`` if none, else ``either``.
+
+    A table with several ``duration_s`` (from ``checkpoints_s``) is summarised per
+    duration, and the result has a ``duration_s`` column."""
     t = table[table["mode"] != "error"].copy()
     t["abs_torque"] = t["torque_nnm"].abs()
-    agg = t.groupby(["abs_torque", "shear_per_s"])["mode"].agg(
+    keys = ["abs_torque", "shear_per_s"]
+    if "duration_s" in t and t["duration_s"].nunique() > 1:
+        keys = ["duration_s", *keys]
+    agg = t.groupby(keys)["mode"].agg(
         lambda m: "wrapped" if (m == "wrapped").all() else (
             "either" if (m == "wrapped").any() else m.iloc[0]))
     return agg.rename("outcome").reset_index()
@@ -581,13 +626,25 @@ def mode_summary(table: pd.DataFrame) -> pd.DataFrame:
 def critical_torque(table: pd.DataFrame) -> pd.DataFrame:
     """Wrapping thresholds per shear rate, from the per-(|τ|, γ) outcomes.
 
-    Returns one row per γ: ``max_abs_torque_all_pull`` -- the largest |τ| up to which no
+    Returns one row per γ (per ``duration_s`` and γ when the table holds several
+    durations): ``max_abs_torque_all_pull`` -- the largest |τ| up to which no
     phase wraps at any torque of the grid; ``min_abs_torque_all_wrapped`` -- the smallest
     |τ| from which every phase wraps at every larger torque of the grid (the paper's
     phase-independent threshold); ``min_abs_torque_any_wrapped`` -- the smallest |τ| at
     which some phase wraps.  NaN where the grid does not bracket the threshold.
     """
     summ = mode_summary(table)
+    if "duration_s" in summ:
+        return pd.concat([_thresholds(sub).assign(duration_s=d)[["duration_s", *_CRIT_COLS]]
+                          for d, sub in summ.groupby("duration_s")], ignore_index=True)
+    return _thresholds(summ)
+
+
+_CRIT_COLS = ["shear_per_s", "max_abs_torque_all_pull", "min_abs_torque_all_wrapped",
+              "min_abs_torque_any_wrapped"]
+
+
+def _thresholds(summ: pd.DataFrame) -> pd.DataFrame:
     rows = []
     nan = float("nan")
     for g, sub in summ.groupby("shear_per_s"):
@@ -605,17 +662,18 @@ def critical_torque(table: pd.DataFrame) -> pd.DataFrame:
             "min_abs_torque_all_wrapped": float(tq[len(tq) - tail]) if tail else nan,
             "min_abs_torque_any_wrapped": float(tq[anyw][0]) if anyw.any() else nan,
         })
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows, columns=_CRIT_COLS)
 
 
 def plot_mode_map(table: pd.DataFrame, path: str | Path, *, title: str | None = None) -> Path:
     """Figure-6D-style map: |τ| vs γ, circles wrapped, crosses pull, triangles either (with
-    the number of phases that wrapped)."""
+    the number of phases that wrapped), from the rows at the longest ``duration_s``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    table = final_rows(table)
     summ = mode_summary(table)
     ok = table[table["mode"] != "error"].assign(abs_torque=table["torque_nnm"].abs())
     frac = ok.groupby(["abs_torque", "shear_per_s"])["mode"].agg(
