@@ -375,23 +375,27 @@ def part_local_drag(duration: float = 0.8) -> None:
 
 def part_fig6_long(duration: float = 1.6) -> None:
     """The map's cells that break the paper's picture, run twice as long (1.6 s): τ = −2 at
-    γ = 20 and 50 (all 8 phases; does the pull persist, do the single wraps hold?), the
-    phases that stay pull at |τ| ≥ 3.5 under shear (late wraps?) and τ = −2, −3 in still
-    fluid.  The same output interval as ``fig6`` makes the first 0.8 s step for step the
-    stored map's runs, so the 0.8-s rows are checked against
-    ``benchmarks/sim_flexible_fig6.csv``; modes are also reported at 1.2 s."""
+    γ = 20 and 50 (all 8 phases; does the pull persist, do the single wraps hold?), every
+    phase that stays pull at |τ| ≥ 3 under shear (late wraps?) and τ = −2, −3 in still
+    fluid (34 runs, 2.8 h of CPU, ~90 min on 2 cores).  The same output interval as
+    ``fig6`` makes the first 0.8 s step for step the stored map's runs, so the 0.8-s rows
+    are checked against ``benchmarks/sim_flexible_fig6.csv``; modes are also reported at
+    1.2 s.  It also prints the phase-independent thresholds at 0.8, 1.2 and 1.6 s over the
+    map with these cells replaced (every other cell of the map wrapped within 0.8 s)."""
     import pandas as pd
 
-    from bacttrack.sim.steppers import final_rows
+    from bacttrack.sim.steppers import final_rows, plot_mode_map
 
     print(f"# fig6_long: mu = {PAPER_MU:g}, {duration} s (checkpoints 0.8, 1.2), ds 0.0714")
     OUT.mkdir(parents=True, exist_ok=True)
     phases = list(np.arange(8) * 45.0)
     pts = [(-2.0, 50.0, p) for p in phases]
     pts += [(-4.0, 50.0, 270.0), (-3.5, 50.0, 315.0)]
+    pts += [(-3.0, 50.0, p) for p in (0.0, 45.0, 315.0)]
     pts += [(-2.0, 20.0, p) for p in phases]
     pts += [(-5.0, 20.0, 225.0)] + [(t, 20.0, p) for t in (-4.0, -3.5)
                                      for p in (225.0, 270.0, 315.0)]
+    pts += [(-3.0, 20.0, p) for p in (180.0, 225.0, 270.0, 315.0)]
     pts += [(-3.0, 0.0, 0.0), (-2.0, 0.0, 0.0)]
     t0 = time.perf_counter()
     tab = sweep(pts, workers=2, duration_s=duration, mu=PAPER_MU, output_interval_s=0.01,
@@ -410,16 +414,50 @@ def part_fig6_long(duration: float = 1.6) -> None:
         r = pd.read_csv(ref).set_index(["torque_nnm", "shear_per_s", "phase_deg"])
         at = tab[np.isclose(tab["duration_s"], 0.8)].set_index(
             ["torque_nnm", "shear_per_s", "phase_deg"])
-        j = at.join(r[["mode", "winding_turns"]], rsuffix="_map", how="inner")
+        j = at.join(r[["mode", "winding_turns"]].add_suffix("_map"), how="inner")
         wide["map_0.8s"] = j["mode_map"]
         dw = (j["winding_turns"] - j["winding_turns_map"]).abs()
         print(f"# 0.8-s rows against the stored map: {int((j['mode'] == j['mode_map']).sum())}"
               f"/{len(j)} modes equal, max |winding difference| {dw.max():.2g} turns")
     print(wide.reset_index().to_string(index=False))
+    if ref.exists():
+        print("# thresholds over the map with these cells rerun (cells wrapped within 0.8 s "
+              "and not rerun are counted wrapped later)")
+        merged = merged_map(pd.read_csv(ref), tab)
+        print(critical_torque(merged).to_string(index=False))
+        counts = merged.assign(abs_torque=merged["torque_nnm"].abs()).groupby(
+            ["duration_s", "abs_torque", "shear_per_s"])["mode"].agg(
+            lambda m: f"{int((m == 'wrapped').sum())}/{len(m)}")
+        print("# phases wrapped")
+        print(counts.unstack("shear_per_s").to_string())
+        plot_mode_map(merged, OUT / "sim_flexible_fig6_long.png",
+                      title=f"flexible model, μ = {PAPER_MU:g}, {duration} s, Δs 0.0714 µm "
+                      "(0.8-s map + reruns)")
     print(tab[cols + ["duration_s"]].groupby(["shear_per_s", "torque_nnm", "duration_s"])
           ["mode"].agg(lambda m: f"{int((m == 'wrapped').sum())}/{len(m)} wrapped")
           .to_string())
     print(f"# wall {time.perf_counter() - t0:.0f} s")
+
+
+def merged_map(fig6, long):
+    """The map at each duration of ``long``: the 0.8-s map ``fig6`` with its rerun
+    cells replaced by their rows at that duration (the cells not rerun had all wrapped
+    within 0.8 s and are counted wrapped).  In still fluid the phase is an exact symmetry,
+    so a rerun phase stands for all of them."""
+    import pandas as pd
+
+    key = ["torque_nnm", "shear_per_s", "phase_deg"]
+    base = fig6.set_index(key)["mode"]
+    parts = []
+    for d, sub in long.groupby("duration_s"):
+        m = base.copy()
+        for (tq, g, ph), mode in sub.set_index(key)["mode"].items():
+            if g == 0.0:
+                m.loc[(tq, g, slice(None))] = mode
+            else:
+                m.loc[(tq, g, ph)] = mode
+        parts.append(m.rename("mode").reset_index().assign(duration_s=d))
+    return pd.concat(parts, ignore_index=True)
 
 
 def part_converge(duration: float = 0.02) -> None:

@@ -565,7 +565,8 @@ def sweep(
         duration_s`` (the simulated time the row summarises), ``mode`` (:func:`final_mode`
         over the samples up to ``duration_s``), ``p_len_um, winding_turns`` (at that time),
         ``max_winding_turns, wrapped_fraction`` (of the samples), ``first_wrapped_s,
-        x_um, y_um, z_um`` (body centre at the end), ``wall_s, error``.
+        x_um, y_um, z_um`` (body centre at that time), ``wall_s`` (of the whole run),
+        ``error``.  A checkpoint earlier than the first output sample gives no row.
     """
     if isinstance(grid, dict):
         g = {_GRID_KEYS[k]: list(v) for k, v in grid.items()}
