@@ -125,6 +125,7 @@ def test_sweep_table_and_map(tmp_path):
                   duration_s=1e-4, dt_s=2e-5, **TINY)
     assert len(table) == 2 and set(table["mode"]) <= {"pull", "wrapped"}
     assert png.stat().st_size > 1000 and (tmp_path / "modes.csv").exists()
+    assert (tmp_path / "modes.csv.json").exists() and not list(tmp_path.glob("*.part"))
 
 
 def test_sweep_checkpoints_equal_shorter_runs():

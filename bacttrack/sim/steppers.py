@@ -591,11 +591,15 @@ def sweep(
     table = pd.DataFrame([row for rows in res for row in rows])
     table.attrs["params"] = {k: v for k, v in kwargs.items()}
     if out_csv is not None:
-        table.to_csv(out_csv, index=False)
-        Path(str(out_csv) + ".json").write_text(json.dumps(
-            {"grid": g, "checkpoints_s": cps,
-             **{k: v for k, v in kwargs.items()
-                if isinstance(v, (int, float, str, bool, type(None)))}}, indent=1))
+        from bacttrack._io import atomic_path  # no partial table under the final name
+
+        with atomic_path(out_csv) as tmp:
+            table.to_csv(tmp, index=False)
+        with atomic_path(str(out_csv) + ".json") as tmp:
+            tmp.write_text(json.dumps(
+                {"grid": g, "checkpoints_s": cps,
+                 **{k: v for k, v in kwargs.items()
+                    if isinstance(v, (int, float, str, bool, type(None)))}}, indent=1))
     if out_png is not None:
         plot_mode_map(table, out_png)
     return table
