@@ -144,7 +144,7 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
                ds_um: float, body_spacing_um: float, out_dt: float, out: Path,
                drag: dict[str, float], checkpoints: list[float]) -> None:
     """``--flexible --sweep``: a grid of flexible runs, final modes table and map."""
-    from .steppers import critical_torque, parse_grid, sweep
+    from .steppers import critical_torque, final_rows, parse_grid, sweep
 
     try:
         grid = parse_grid(spec)
@@ -156,8 +156,8 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
                   checkpoints_s=checkpoints, duration_s=duration, mu=viscosity, ds_um=ds_um,
                   body_spacing_um=body_spacing_um,
                   output_interval_s=min(out_dt, duration / 20), **drag)
-    n_pts = len(table) // (len(checkpoints) + 1) if checkpoints else len(table)
-    click.echo(f"wrote {out} ({n_pts} grid points) and {out.with_suffix('.png')}", err=True)
+    click.echo(f"wrote {out} ({len(final_rows(table))} grid points) and "
+               f"{out.with_suffix('.png')}", err=True)
     ok = table[table["mode"] != "error"]
     if len(ok):
         click.echo("wrapping thresholds |τ| (nN·nm) per shear rate:\n"

@@ -470,6 +470,10 @@ def final_mode(table: pd.DataFrame, *, tail: float = 0.1) -> str:
     return str(table["mode"].iloc[-n:].mode().iloc[0])
 
 
+_OUTCOME_COLS = ["mode", "p_len_um", "winding_turns", "max_winding_turns", "wrapped_fraction",
+                 "first_wrapped_s", "x_um", "y_um", "z_um"]
+
+
 def _outcome(df: pd.DataFrame) -> dict[str, Any]:
     """Mode summary of one run (the samples of ``df``)."""
     last = df.iloc[-1]
@@ -494,11 +498,8 @@ def _sweep_one(job: dict[str, Any]) -> list[dict[str, Any]]:
     try:
         df = simulate_flexible(**kw)
     except Exception as exc:  # noqa: BLE001 - reported per grid point
-        nan = float("nan")
-        return [{**base, "duration_s": duration, "mode": "error", "p_len_um": nan,
-                 "winding_turns": nan, "max_winding_turns": nan, "wrapped_fraction": nan,
-                 "first_wrapped_s": nan, "x_um": nan, "y_um": nan, "z_um": nan,
-                 "wall_s": nan, "error": str(exc).splitlines()[0]}]
+        return [{**base, "duration_s": duration, **dict.fromkeys(_OUTCOME_COLS, float("nan")),
+                 "mode": "error", "wall_s": float("nan"), "error": str(exc).splitlines()[0]}]
     wall = float(df.attrs["info"]["wall_s"])
     rows = []
     tol = 1e-9 * duration
@@ -530,7 +531,7 @@ def parse_grid(text: str) -> dict[str, list[float]]:
 
 
 def sweep(
-    grid: dict[str, list[float]],
+    grid: dict[str, list[float]] | list[tuple[float, float, float]],
     *,
     workers: int = 2,
     out_csv: str | Path | None = None,
