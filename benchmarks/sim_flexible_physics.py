@@ -1,13 +1,13 @@
 """Physics must-shows of the flexible-flagellum simulator (pull -> wrapped, Figure 6).
 
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/sim_flexible_physics.py [part ...]``
-with parts ``wrap pull critical critical_coarse paper converge cost`` (water) and
-``fig6 fig6_long fig6_converge fig6_converge_fine hook_slip hook_stiff hook_stiff_map body_dense
-shear_low local_drag`` (the paper's table viscosity μ = 1e-4, where the Figure-6 result lives; see
-below).  Default: all (many hours on 2 cores; ``fig6`` alone is 2.6 h of CPU).
-Every part prints a table; the ``critical*`` parts also write
-``$SIM_FLEXIBLE_OUT/sim_flexible_map_ds*.csv`` and ``.png`` (Figure-6D-style maps;
-default folder /tmp/sim_flexible).
+with parts ``wrap pull critical critical_coarse paper converge cost`` (water) and ``fig6
+fig6_long fig6_cell fig6_cell_more cell_converge explicit_ref fig6_converge
+fig6_converge_fine hook_slip hook_stiff hook_stiff_map body_dense shear_low local_drag``
+(the paper's table viscosity μ = 1e-4, where the Figure-6 result lives; see below).
+Default: all (many hours on 2 cores; ``fig6`` alone is 2.6 h of CPU).  Every part prints
+a table; the ``critical*`` parts also write ``$SIM_FLEXIBLE_OUT/sim_flexible_map_ds*.csv``
+and ``.png`` (Figure-6D-style maps; default folder /tmp/sim_flexible).
 
 Settings (stated, not hidden): water μ = 1e-6 g/(µm·s) (the viscosity decided in part 1),
 Δs = 0.05 µm (101 nodes, hook = 2 hinges) or 0.1 µm (51 nodes, hook = 1 hinge), the hook
@@ -439,6 +439,88 @@ def part_fig6_long(duration: float = 1.6) -> None:
     print(f"# wall {time.perf_counter() - t0:.0f} s")
 
 
+def part_fig6_cell(duration: float = 0.8) -> None:
+    """The Figure-6 map with the compliance-consistent hook (``hook_model="cell"``: the
+    hinges carry exactly L_h/a_hook; the default ``"hinge"`` hook is 1.26-1.52x more
+    compliant), phases 0, 90, 180, 270° (one phase in still fluid, where it is a
+    symmetry), against the stored ``hinge`` map at the same points (45 runs, ~1 h CPU)."""
+    print(f"# fig6_cell: mu = {PAPER_MU:g}, {duration} s, ds 0.0714, hook_model cell")
+    OUT.mkdir(parents=True, exist_ok=True)
+    pts = [(t, 0.0, 0.0) for t in FIG6_TORQUES]
+    pts += [(t, g, p) for g in (20.0, 50.0) for t in FIG6_TORQUES
+            for p in (0.0, 90.0, 180.0, 270.0)]
+    t0 = time.perf_counter()
+    tab = sweep(pts, workers=2, duration_s=duration, mu=PAPER_MU, output_interval_s=0.01,
+                hook_model="cell", out_csv=OUT / "sim_flexible_fig6_cell.csv")
+    _cell_report(tab, OUT / "sim_flexible_fig6_cell.png", duration)
+    print(f"# wall {time.perf_counter() - t0:.0f} s")
+
+
+def part_fig6_cell_more(duration: float = 0.8) -> None:
+    """The other four phases (45, 135, 225, 315°) of the cell-hook map under shear (40 runs,
+    ~1 h CPU), merged with the stored ``fig6_cell`` table into an 8-phase map that compares
+    with the whole ``hinge`` map."""
+    import pandas as pd
+
+    print(f"# fig6_cell_more: mu = {PAPER_MU:g}, {duration} s, ds 0.0714, hook_model cell")
+    OUT.mkdir(parents=True, exist_ok=True)
+    pts = [(t, g, p) for g in (20.0, 50.0) for t in FIG6_TORQUES
+           for p in (45.0, 135.0, 225.0, 315.0)]
+    t0 = time.perf_counter()
+    tab = sweep(pts, workers=2, duration_s=duration, mu=PAPER_MU, output_interval_s=0.01,
+                hook_model="cell", out_csv=OUT / "sim_flexible_fig6_cell_more.csv")
+    four = pd.read_csv(Path(__file__).with_name("sim_flexible_fig6_cell.csv"))
+    both = pd.concat([four, tab], ignore_index=True).sort_values(
+        ["shear_per_s", "torque_nnm", "phase_deg"], ignore_index=True)
+    both.to_csv(OUT / "sim_flexible_fig6_cell8.csv", index=False)
+    _cell_report(both, OUT / "sim_flexible_fig6_cell8.png", duration)
+    print(f"# wall {time.perf_counter() - t0:.0f} s")
+
+
+FIG6_TORQUES = (-2.0, -3.0, -3.5, -4.0, -5.0)
+
+
+def _cell_report(tab, png: Path, duration: float) -> None:
+    """Cell-hook map against the stored hinge map at the same points: modes, thresholds,
+    counts; writes the map."""
+    import pandas as pd
+
+    from bacttrack.sim.steppers import critical_torque, plot_mode_map
+
+    key = ["torque_nnm", "shear_per_s", "phase_deg"]
+    ref = Path(__file__).with_name("sim_flexible_fig6.csv")
+    if ref.exists():
+        r = pd.read_csv(ref).set_index(key)
+        j = tab.set_index(key).join(r[["mode", "winding_turns"]].add_suffix("_hinge"))
+        print(j[["mode", "mode_hinge", "winding_turns", "winding_turns_hinge",
+                 "first_wrapped_s", "wall_s"]].round(2).reset_index().to_string(index=False))
+        same = int((j["mode"] == j["mode_hinge"]).sum())
+        print(f"# modes equal to the hinge map: {same}/{len(j)}")
+        print("# hinge map at the same points")
+        print(critical_torque(j["mode_hinge"].rename("mode").reset_index()).to_string(
+            index=False))
+    print("# cell hook")
+    print(critical_torque(tab).to_string(index=False))
+    counts = tab.assign(abs_torque=tab["torque_nnm"].abs()).groupby(
+        ["abs_torque", "shear_per_s"])["mode"].agg(
+        lambda m: f"{int((m == 'wrapped').sum())}/{len(m)}")
+    print(counts.unstack("shear_per_s").to_string())
+    plot_mode_map(tab, png,
+                  title=f"flexible model, hook_model cell, μ = {PAPER_MU:g}, {duration} s")
+
+
+def part_cell_converge(duration: float = 0.8) -> None:
+    """τ = −2, γ = 50 (phases 0, 90, 180, 270°) with the cell hook at Δs 0.05 against the
+    ``fig6_cell`` rows at 0.0714: does the below-threshold wrap survive refinement?"""
+    print(f"# cell_converge: mu = {PAPER_MU:g}, {duration} s, ds 0.05, hook_model cell")
+    pts = [(-2.0, 50.0, p) for p in (0.0, 90.0, 180.0, 270.0)]
+    tab = sweep(pts, workers=2, duration_s=duration, mu=PAPER_MU, output_interval_s=0.01,
+                hook_model="cell", ds_um=0.05)
+    print(tab[["torque_nnm", "shear_per_s", "phase_deg", "mode", "winding_turns",
+               "max_winding_turns", "first_wrapped_s", "wall_s"]].round(2).to_string(
+        index=False))
+
+
 def merged_map(fig6, long):
     """The map at each duration of ``long``: the 0.8-s map ``fig6`` with its rerun
     cells replaced by their rows at that duration (the cells not rerun had all wrapped
@@ -458,6 +540,76 @@ def merged_map(fig6, long):
                 m.loc[(tq, g, ph)] = mode
         parts.append(m.rename("mode").reset_index().assign(duration_s=d))
     return pd.concat(parts, ignore_index=True)
+
+
+def _explicit_chunks(label: str, *, ds: float, duration: float, chunk: float,
+                     wall_cap: float, frac: float = 0.5) -> list[dict]:
+    """Forward Euler (the paper's scheme) at ``frac`` of its linear stability limit at the
+    start, run in chunks of ``chunk`` s; a chunk that trips the instability detector is
+    redone from its start at half the step.  One row per chunk."""
+    from bacttrack.sim.steppers import SimulationUnstable, stable_explicit_dt
+
+    p = FlexibleParams(torque_nnm=-4.0, shear_per_s=0.0, ds_um=ds, mu=PAPER_MU)
+    sw = FlexibleSwimmer(p)
+    s = sw.initial_state()
+    dt = frac * stable_explicit_dt(sw, s)
+    rows, t, steps, t0 = [], 0.0, 0, time.perf_counter()
+    while t < duration - 1e-12 and time.perf_counter() - t0 < wall_cap:
+        try:
+            df, s_new, info = run(p, duration_s=chunk, dt_s=dt, scheme="explicit",
+                                  state=s, output_interval_s=chunk / 20)
+        except SimulationUnstable:
+            dt *= 0.5
+            continue
+        s, t, steps = s_new, t + chunk, steps + info["steps"]
+        ob = sw.observables(s)
+        rows.append({"label": label, "ds": ds, "t_end": t, "dt": dt, "steps": steps,
+                     "motor_hz": _time_mean(df, "motor_rate_hz"),
+                     "helix_hz": _time_mean(df, "filament_rate_hz"),
+                     "winding": ob["winding_turns"], "mode": df["mode"].iloc[-1],
+                     "wrapped_frac": float((df["mode"].iloc[1:] == "wrapped").mean()),
+                     "body_disp": float(np.linalg.norm(s.c - np.asarray(p.center0))),
+                     "body_um": np.round(s.c, 4).tolist(), "wall_s": time.perf_counter() - t0})
+        r = rows[-1]
+        print(f"{label:>14} t={t:6.4f} dt={dt:.2e} steps={steps:7d} motor={r['motor_hz']:8.2f} "
+              f"helix={r['helix_hz']:7.2f} winding={r['winding']:5.2f} {r['mode']:>8} "
+              f"disp={r['body_disp']:5.2f} wall={r['wall_s']:6.0f}", flush=True)
+    return rows
+
+
+def _explicit_job(kw):
+    return _explicit_chunks(**kw)
+
+
+def part_explicit_ref(duration: float = 0.8) -> None:
+    """Is the hook slip at the paper's spacing a property of the model or of the
+    semi-implicit stepper?  The paper's own scheme, forward Euler, at half its linear
+    stability limit (~5e-6 s at μ = 1e-4, 100-200 × smaller than the adaptive
+    semi-implicit steps), τ = −4, γ = 0: at Δs 0.0303 (4 hook hinges; semi-implicit: motor
+    −82 vs helix −2.2 Hz over the first 0.15 s, pull at 0.8 s) and at Δs 0.0714 (2 hinges;
+    semi-implicit: −6.6 vs −2.4 Hz, wrapped from 0.45 s).  Rates are time means over each
+    0.05-s chunk; one process per spacing (about 40 and 20 min)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    print(f"# explicit_ref: forward Euler, mu = {PAPER_MU:g}, tau -4, gamma 0, {duration} s")
+    jobs = [dict(label=f"explicit ds{ds:g}", ds=ds, duration=duration, chunk=0.05,
+                 wall_cap=float(os.environ.get("EXPLICIT_WALL_CAP_S", 6000)))
+            for ds in (0.0303, 0.0714)]
+    with ProcessPoolExecutor(max_workers=2) as ex:
+        res = list(ex.map(_explicit_job, jobs))
+    for rows in res:
+        if not rows:
+            continue
+        first = [r for r in rows if r["t_end"] <= 0.15 + 1e-9]
+        w = np.array([r["t_end"] for r in first])
+        if len(first):
+            m = np.mean([r["motor_hz"] for r in first])
+            h = np.mean([r["helix_hz"] for r in first])
+            print(f"# {rows[0]['label']}: first {w[-1]:.2f} s motor {m:.2f} Hz, helix "
+                  f"{h:.2f} Hz, ratio {m / h:.1f}; at {rows[-1]['t_end']:.2f} s "
+                  f"{rows[-1]['mode']}, winding {rows[-1]['winding']:.3f}, body at "
+                  f"{rows[-1]['body_um']} µm, {rows[-1]['steps']} steps, "
+                  f"{rows[-1]['wall_s']:.0f} s")
 
 
 def part_converge(duration: float = 0.02) -> None:
@@ -490,9 +642,13 @@ def part_cost(n: int = 20) -> None:
               f"5e6 steps (0.1 s at dt 2e-8) = {c * 5e6 / 3600:.1f} h")
 
 
-PARTS = {"fig6": part_fig6, "fig6_long": part_fig6_long, "fig6_converge": part_fig6_converge,
+PARTS = {"fig6": part_fig6, "fig6_long": part_fig6_long, "fig6_cell": part_fig6_cell,
+         "fig6_cell_more": part_fig6_cell_more,
+         "cell_converge": part_cell_converge,
+         "fig6_converge": part_fig6_converge,
          "fig6_converge_fine": part_fig6_converge_fine, "hook_slip": part_hook_slip,
-         "hook_stiff": part_hook_stiff, "body_dense": part_body_dense,
+         "hook_stiff": part_hook_stiff, "explicit_ref": part_explicit_ref,
+         "body_dense": part_body_dense,
          "hook_stiff_map": part_hook_stiff_map,
          "shear_low": part_shear_low, "local_drag": part_local_drag,
          "wrap": part_wrap, "pull": part_pull, "critical": part_critical,

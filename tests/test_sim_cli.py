@@ -212,3 +212,25 @@ def test_flexible_local_drag_reaches_the_model(tmp_path):
                                         str(tmp_path / "x.csv")])
     assert bad.exit_code == 2 and "--local-drag" in bad.output
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_flexible_hook_model_reaches_the_model(tmp_path):
+    """--hook-model cell changes the run and is recorded; without --flexible it is a usage
+    error with no file written."""
+    runs = {}
+    for model in ("cell", "hinge"):
+        out = tmp_path / f"{model}.csv"
+        res = CliRunner().invoke(simulate, ["--flexible", "--mode", "pull", "--shear", "0",
+                                            "--viscosity", "1e-4", "--hook-model", model,
+                                            "--duration", "0.002", "--fps", "5000",
+                                            "--out", str(out)])
+        assert res.exit_code == 0, res.output
+        side = json.loads(out.with_suffix(".json").read_text())
+        assert side["hook_model"] == model and side["params"]["hook_model"] == model
+        runs[model] = pd.read_csv(out)
+    assert not np.allclose(runs["cell"]["motor_rate_hz"], runs["hinge"]["motor_rate_hz"],
+                           rtol=1e-3)
+    bad = CliRunner().invoke(simulate, ["--hook-model", "cell", "--out",
+                                        str(tmp_path / "x.csv")])
+    assert bad.exit_code == 2 and "--hook-model" in bad.output
+    assert not (tmp_path / "x.csv").exists()

@@ -424,3 +424,31 @@ def test_local_drag_scales_with_viscosity():
     c = run(_tiny(mu=1e-4, shear_per_s=4.0, **local_drag("density", mu=1e-5)),
             duration_s=4e-2, dt_s=2e-3)[1]
     assert np.abs(a.x - c.x).max() > 1e-3
+
+
+@pytest.mark.parametrize("ds", [0.0714, 0.05, 0.04, 0.0303])
+def test_cell_hook_has_the_hooks_compliance_at_any_spacing(ds):
+    """A hook of length L_h and modulus a_h in series with the filament (a) has the excess
+    bending compliance L_h (1/a_h − 1/a) over an all-filament rod, whatever Δs: the sum of
+    the hinges' compliances (pole hinge included) must give that with ``hook_model="cell"``;
+    ``"hinge"`` counts one hinge too many."""
+    from bacttrack.sim.rod import A_BEND
+
+    def excess(model):
+        sw = FlexibleSwimmer(FlexibleParams(ds_um=ds, hook_model=model))
+        m = sw.p.n_hook + 3
+        hinges = 1.0 / sw.k_ang + np.sum(ds / sw.rod.a[:m, 0])
+        return sw, hinges - (m + 0.5) * ds / A_BEND
+
+    sw, ex = excess("cell")
+    lh = sw.p.hook_length_um
+    want = lh * (sw.p.hook_factor - 1.0) / A_BEND
+    assert ex == pytest.approx(want, rel=1e-9)
+    assert np.all(sw.rod.a[sw.p.n_hook:, 0] == A_BEND)  # the filament is untouched
+    _, ex_hinge = excess("hinge")
+    assert ex_hinge > 1.2 * want
+
+
+def test_hook_model_rejects_unknown():
+    with pytest.raises(ValueError, match="hook_model"):
+        FlexibleParams(hook_model="spring")

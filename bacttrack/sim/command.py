@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 
 from .flexible import BODY_SPACING_UM as FLEX_BODY_SPACING_UM
-from .flexible import DEFAULT_DS_UM, LOCAL_DRAG_READINGS, local_drag
+from .flexible import DEFAULT_DS_UM, HOOK_MODELS, LOCAL_DRAG_READINGS, local_drag
 from .geometry import DEFAULT_EPS_UM, DEFAULT_SPACING_UM, make_swimmer
 from .kernels import WATER_MU
 from .rigid import RigidModel, SimulationError, integrate
@@ -142,7 +142,7 @@ def _parse_times(text: str | None, *, duration: float) -> list[float]:
 
 def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
                ds_um: float, body_spacing_um: float, out_dt: float, out: Path,
-               drag: dict[str, float], checkpoints: list[float]) -> None:
+               model_kw: dict[str, object], checkpoints: list[float]) -> None:
     """``--flexible --sweep``: a grid of flexible runs, final modes table and map."""
     from .steppers import critical_torque, final_rows, parse_grid, sweep
 
@@ -155,7 +155,7 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
     table = sweep(grid, workers=workers, out_csv=out, out_png=out.with_suffix(".png"),
                   checkpoints_s=checkpoints, duration_s=duration, mu=viscosity, ds_um=ds_um,
                   body_spacing_um=body_spacing_um,
-                  output_interval_s=min(out_dt, duration / 20), **drag)
+                  output_interval_s=min(out_dt, duration / 20), **model_kw)
     click.echo(f"wrote {out} ({len(final_rows(table))} grid points) and "
                f"{out.with_suffix('.png')}", err=True)
     ok = table[table["mode"] != "error"]
@@ -200,6 +200,12 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
               "units do not fit its equation: 'density' reads α₁, β per unit length (slip "
               "~1.4x the filament's own mobility), 'node' per node at Δs 0.0303 (~4%). "
               "Scaled by viscosity/1e-4.")
+@click.option("--hook-model", "hook_model", type=click.Choice(list(HOOK_MODELS)),
+              default="hinge", show_default=True,
+              help="With --flexible: 'hinge' gives the hook's modulus to its hinges and the "
+              "pole hinge (one hinge more compliant than the hook's length; the Figure-6 "
+              "map's), 'cell' integrates 1/modulus over each hinge's arc (exactly the hook's "
+              "compliance at any --ds).")
 @click.option("--sweep", "sweep_spec", default=None, metavar="GRID",
               help="With --flexible: a grid such as 'torque=-2,-3,-4;shear=0,20,50;phase=0' "
               "run in parallel; writes the table of final modes to --out and a map PNG.")
@@ -213,8 +219,8 @@ def _run_sweep(spec: str, *, workers: int, duration: float, viscosity: float,
 @click.option("--out", "out", type=click.Path(dir_okay=False), required=True,
               help="Output CSV (a FILE.json sidecar records every parameter).")
 def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, fps, dt,
-             flexible, ds_um, drag_reading, sweep_spec, workers, checkpoints, as_frames,
-             out) -> None:
+             flexible, ds_um, drag_reading, hook_model, sweep_spec, workers, checkpoints,
+             as_frames, out) -> None:
     """Simulate a P. putida model swimmer (regularized Stokeslets) in shear flow."""
     from bacttrack._io import write_csv, write_json  # local: keeps the module import light
 
@@ -229,7 +235,10 @@ def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, f
                                  param_hint="--ds")
     if drag_reading != "off" and not flexible:
         raise click.UsageError("--local-drag needs --flexible")
-    drag = local_drag(drag_reading, mu=viscosity)
+    if hook_model != "hinge" and not flexible:
+        raise click.UsageError("--hook-model needs --flexible")
+    model_kw: dict[str, object] = {**local_drag(drag_reading, mu=viscosity),
+                                   "hook_model": hook_model}
     phase_list = [phase] if phases is None else list(phase + 360.0 * np.arange(phases) / phases)
     if checkpoints is not None and sweep_spec is None:
         raise click.UsageError("--checkpoints needs --sweep")
@@ -238,7 +247,7 @@ def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, f
             raise click.UsageError("--sweep needs --flexible")
         _run_sweep(sweep_spec, workers=workers, duration=duration, viscosity=viscosity,
                    ds_um=ds_um, body_spacing_um=spacing, out_dt=1.0 / fps, out=Path(out),
-                   drag=drag, checkpoints=_parse_times(checkpoints, duration=duration))
+                   model_kw=model_kw, checkpoints=_parse_times(checkpoints, duration=duration))
         return
     if flexible:
         try:
@@ -252,7 +261,8 @@ def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, f
             try:
                 tb = sim_flex(torque_nnm=tau, shear_per_s=shear, phase_deg=float(ph),
                               duration_s=duration, mu=viscosity, ds_um=ds_um,
-                              body_spacing_um=spacing, output_interval_s=1.0 / fps, **drag)
+                              body_spacing_um=spacing, output_interval_s=1.0 / fps,
+                              **model_kw)
             except unstable as exc:
                 raise click.ClickException(f"simulation failed: {exc}") from exc
             if phases is not None:
@@ -261,7 +271,7 @@ def simulate(mode, torque, shear, phase, phases, duration, viscosity, spacing, f
         table = pd.concat(tables, ignore_index=True)
         info = {"model": "flexible", "mode": mode, "torque_nnm": tau, "shear_per_s": shear,
                 "phases_deg": phase_list, "duration_s": duration, "viscosity_g_um_s": viscosity,
-                "ds_um": ds_um, "local_drag": drag_reading,
+                "ds_um": ds_um, "local_drag": drag_reading, "hook_model": hook_model,
                 "params": tables[0].attrs.get("params", {}),
                 "steps": int(sum(tb.attrs["info"]["steps"] for tb in tables)),
                 "wall_time_total_s": float(sum(tb.attrs["info"]["wall_s"] for tb in tables))}

@@ -15,7 +15,8 @@ Model (supplementary "Mathematical framework" of the paper, with the changes sta
   paper's model and removes one stiff time scale.
 * **Attachment / motor**: node 0 is tied to the flagellated pole by a spring of the edge
   stiffness b/Δs and the first triad's D³ is held along the pole normal E by a hinge of the
-  hook stiffness a_hook/Δs (rotation about E is free: that is the motor).  The motor applies
+  hook stiffness a_hook/Δs (``hook_model="cell"``: 2a_hook/Δs, its cell being the first
+  half edge; rotation about E is free: that is the motor).  The motor applies
   +τE to the first triad and −τE to the body.  Positive τ = counter-clockwise (push).
 * **Repulsion**: nodes beyond ``rep_start_um`` of arc length feel a short-range repulsion
   from the body surface, energy Δs·k (d₀ − d)³/(3d₀) per node for distance d < d₀, with the
@@ -112,6 +113,7 @@ LOCAL_DRAG_READINGS = {
              "beta_g_um_per_s": BETA_PAPER / DS_PAPER, "alpha2_g_per_s": ALPHA2_PAPER},
 }
 PAPER_MU = 1e-4  # the viscosity of the table the coefficients belong to
+HOOK_MODELS = ("hinge", "cell")
 
 
 def local_drag(reading: str, *, mu: float) -> dict[str, float]:
@@ -192,8 +194,17 @@ class FlexibleParams:
         Curvilinear flagellum length ℓ.
     hook_length_um : float
         Physical hook length (the paper's 4Δs = 0.1212 µm).  The hook is
-        ``n_hook = max(1, round(hook_length_um/Δs))`` hinges whose bending modulus is scaled
-        so that the hook's bending compliance L_h/a_hook equals the paper's at any Δs.
+        ``n_hook = max(1, round(hook_length_um/Δs))`` hinges; how their moduli are set is
+        ``hook_model``'s choice.
+    hook_model : {"hinge", "cell"}
+        How the hook's modulus reaches the hinges.  ``"hinge"`` (default, the Figure-6
+        map's): the ``n_hook`` hook hinges and the pole hinge all carry the hook modulus
+        scaled by n_hook·Δs/L_h, so the ``n_hook`` hinges alone would carry L_h/a_hook and
+        the pole hinge adds one more (1.26-1.52x the hook's compliance at Δs 0.03-0.07).
+        ``"cell"``: each hinge's compliance is ∫ ds/a(s) over its own
+        cell of arc length (the pole hinge's cell is [0, Δs/2], the body being rigid), so
+        the hinges add up to exactly L_h/a_hook at any Δs and the hinge at the hook's end
+        is the series of hook and filament.
     taper_um : float
         Length over which the intrinsic curvature ramps up after the hook.
     with_body : bool
@@ -231,6 +242,7 @@ class FlexibleParams:
     length_um: float = FLAGELLUM_LENGTH
     hook_length_um: float = 4 * DS_PAPER
     hook_factor: float = HOOK_FACTOR
+    hook_model: str = "hinge"
     taper_um: float = 0.6
     kappa: tuple[float, float, float] = (KAPPA_CURV, 0.0, -KAPPA_TWIST)
     a_bend: float = A_BEND
@@ -251,6 +263,8 @@ class FlexibleParams:
     alpha2_g_per_s: float | None = None
 
     def __post_init__(self) -> None:
+        if self.hook_model not in HOOK_MODELS:
+            raise ValueError(f"hook_model must be one of {HOOK_MODELS}, got {self.hook_model!r}")
         for name in ("alpha1_g_per_um_s", "beta_g_um_per_s", "alpha2_g_per_s"):
             v = getattr(self, name)
             if v is not None and not (np.isfinite(v) and v > 0):
@@ -328,7 +342,9 @@ class FlexibleSwimmer:
             n_hook=params.n_hook, hook_factor=params.hook_factor, taper_um=params.taper_um,
         )
         nh = params.n_hook
-        if nh > 0:
+        if nh > 0 and params.hook_model == "cell":
+            a_hook = self._cell_hook(params)
+        elif nh > 0:
             # keep the hook's bending compliance (length / modulus) at the paper's value
             scale = nh * ds / params.hook_length_um
             a_hook = params.a_bend / params.hook_factor * scale
@@ -382,6 +398,22 @@ class FlexibleSwimmer:
             self.ainv_k_b = self.ainv_b @ kb
         else:
             self.zb = np.zeros((0, 3))
+
+    def _cell_hook(self, p: FlexibleParams) -> float:
+        """Set the hook hinges' bending moduli from the compliance ∫ ds/a(s) of each hinge's
+        cell; return the pole hinge's equivalent modulus (its stiffness times Δs)."""
+        ds, lh = p.ds_um, p.hook_length_um
+        a_h = p.a_bend / p.hook_factor
+
+        def compliance(lo: float, hi: float) -> float:
+            in_hook = max(0.0, min(hi, lh) - lo)
+            return in_hook / a_h + (hi - lo - in_hook) / p.a_bend
+
+        k = 1
+        while (k - 0.5) * ds < lh and k - 1 < self.rod.a.shape[0]:
+            self.rod.a[k - 1, 0:2] = ds / compliance((k - 0.5) * ds, (k + 0.5) * ds)
+            k += 1
+        return ds / compliance(0.0, 0.5 * ds)
 
     # ------------------------------------------------------------------ set-up
     def initial_state(self) -> SwimmerState:
