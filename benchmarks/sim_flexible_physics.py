@@ -584,8 +584,8 @@ def _explicit_job(kw):
 def part_explicit_ref(duration: float = 0.8) -> None:
     """Is the hook slip at the paper's spacing a property of the model or of the
     semi-implicit stepper?  The paper's own scheme, forward Euler, at half its linear
-    stability limit (~5e-6 s at μ = 1e-4, 100-200 × smaller than the adaptive
-    semi-implicit steps), τ = −4, γ = 0: at Δs 0.0303 (4 hook hinges; semi-implicit: motor
+    stability limit (~5e-6 s at μ = 1e-4, 35-350 × smaller than the mean adaptive
+    semi-implicit step), τ = −4, γ = 0: at Δs 0.0303 (4 hook hinges; semi-implicit: motor
     −82 vs helix −2.2 Hz over the first 0.15 s, pull at 0.8 s) and at Δs 0.0714 (2 hinges;
     semi-implicit: −6.6 vs −2.4 Hz, wrapped from 0.45 s).  Rates are time means over each
     0.05-s chunk; one process per spacing (about 40 and 20 min)."""
