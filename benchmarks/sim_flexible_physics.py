@@ -2,7 +2,7 @@
 
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/sim_flexible_physics.py [part ...]``
 with parts ``wrap pull critical critical_coarse paper converge cost`` (water) and ``fig6
-fig6_long fig6_cell fig6_cell_more cell_converge explicit_ref fig6_converge
+fig6_long fig6_cell fig6_cell_more cell_converge pole_soft explicit_ref fig6_converge
 fig6_converge_fine hook_slip hook_stiff hook_stiff_map body_dense shear_low local_drag``
 (the paper's table viscosity μ = 1e-4, where the Figure-6 result lives; see below).
 Default: all (many hours on 2 cores; ``fig6`` alone is 2.6 h of CPU).  Every part prints
@@ -521,6 +521,24 @@ def part_cell_converge(duration: float = 0.8) -> None:
         index=False))
 
 
+def part_pole_soft(duration: float = 0.8) -> None:
+    """The hook's boundary condition at the motor, which the paper leaves open: with the
+    cell hook, a pole hinge 10 × softer than the hook's (``pole_factor=0.1``) and a free
+    pole (0) at the paper's Δs 0.0303 (hook-slip rates over 0.15 s), and the τ = −4, γ = 0
+    wrap with the soft pole at Δs 0.0303, 0.04 and 0.0714 over ``duration``."""
+    print(f"# pole_soft: mu = {PAPER_MU:g}, tau -4, gamma 0, hook_model cell")
+    print(HDR)
+    base = dict(shear_per_s=0.0, mu=PAPER_MU, dt=1e-3, adaptive=True, dt_max=1e-2,
+                torque_nnm=-4.0, hook_model="cell")
+    jobs = [(f"pole {f:g} ds{0.0303:g}", dict(base, ds_um=0.0303, pole_factor=f,
+                                             duration=0.15, out=0.0015)) for f in (0.1, 0.0)]
+    jobs += [(f"pole 0.1 ds{ds:g}", dict(base, ds_um=ds, pole_factor=0.1, duration=duration,
+                                         out=0.01)) for ds in (0.0303, 0.04, 0.0714)]
+    for r in _pool(jobs):
+        show(r)
+        _extra(r)
+
+
 def merged_map(fig6, long):
     """The map at each duration of ``long``: the 0.8-s map ``fig6`` with its rerun
     cells replaced by their rows at that duration (the cells not rerun had all wrapped
@@ -644,7 +662,7 @@ def part_cost(n: int = 20) -> None:
 
 PARTS = {"fig6": part_fig6, "fig6_long": part_fig6_long, "fig6_cell": part_fig6_cell,
          "fig6_cell_more": part_fig6_cell_more,
-         "cell_converge": part_cell_converge,
+         "cell_converge": part_cell_converge, "pole_soft": part_pole_soft,
          "fig6_converge": part_fig6_converge,
          "fig6_converge_fine": part_fig6_converge_fine, "hook_slip": part_hook_slip,
          "hook_stiff": part_hook_stiff, "explicit_ref": part_explicit_ref,

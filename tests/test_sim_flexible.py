@@ -452,3 +452,24 @@ def test_cell_hook_has_the_hooks_compliance_at_any_spacing(ds):
 def test_hook_model_rejects_unknown():
     with pytest.raises(ValueError, match="hook_model"):
         FlexibleParams(hook_model="spring")
+
+
+def test_pole_factor_scales_only_the_pole_hinge():
+    """The pole hinge's energy ½k|D³ − E|² scales with ``pole_factor``; the rest of the
+    energy does not change (a state with the first triad tilted off the pole normal)."""
+    from bacttrack.sim.rod import rotation_matrices
+
+    def energies(f):
+        sw = FlexibleSwimmer(FlexibleParams(ds_um=0.1, pole_factor=f))
+        s = sw.initial_state()
+        s.q[0] = rotation_matrices(np.array([0.0, 0.0, 0.3])) @ s.q[0]
+        return sw.energy(s), sw.energy(s, elastic_only=True)
+
+    e1, rod1 = energies(1.0)
+    e3, rod3 = energies(3.0)
+    e0, rod0 = energies(0.0)
+    assert rod1 == rod3 == rod0
+    assert e1 - e0 > 0
+    assert e3 - e0 == pytest.approx(3.0 * (e1 - e0), rel=1e-9)
+    with pytest.raises(ValueError, match="pole_factor"):
+        FlexibleParams(pole_factor=-1.0)

@@ -205,6 +205,10 @@ class FlexibleParams:
         cell of arc length (the pole hinge's cell is [0, Δs/2], the body being rigid), so
         the hinges add up to exactly L_h/a_hook at any Δs and the hinge at the hook's end
         is the series of hook and filament.
+    pole_factor : float
+        Multiplies the pole hinge's stiffness (the hinge holding the first triad's D³ along
+        the pole normal).  The paper does not state the hook's boundary condition at the
+        motor; 1 keeps ``hook_model``'s value, 0 makes the pole a free joint.
     taper_um : float
         Length over which the intrinsic curvature ramps up after the hook.
     with_body : bool
@@ -243,6 +247,7 @@ class FlexibleParams:
     hook_length_um: float = 4 * DS_PAPER
     hook_factor: float = HOOK_FACTOR
     hook_model: str = "hinge"
+    pole_factor: float = 1.0
     taper_um: float = 0.6
     kappa: tuple[float, float, float] = (KAPPA_CURV, 0.0, -KAPPA_TWIST)
     a_bend: float = A_BEND
@@ -265,6 +270,8 @@ class FlexibleParams:
     def __post_init__(self) -> None:
         if self.hook_model not in HOOK_MODELS:
             raise ValueError(f"hook_model must be one of {HOOK_MODELS}, got {self.hook_model!r}")
+        if not (np.isfinite(self.pole_factor) and self.pole_factor >= 0):
+            raise ValueError(f"pole_factor must be a number >= 0, got {self.pole_factor!r}")
         for name in ("alpha1_g_per_um_s", "beta_g_um_per_s", "alpha2_g_per_s"):
             v = getattr(self, name)
             if v is not None and not (np.isfinite(v) and v > 0):
@@ -357,7 +364,7 @@ class FlexibleSwimmer:
         self.tau = kn.nnm_to_code(params.torque_nnm)
         self.gamma = float(params.shear_per_s)
         self.k_pos = params.b_stretch / ds
-        self.k_ang = a_hook / ds
+        self.k_ang = a_hook / ds * params.pole_factor
         self.nf = 3 * self.n + 3 * (self.n - 1)
         self.ndof = self.nf + (6 if params.with_body else 0)
         self.rep_first = int(np.ceil(params.rep_start_um / ds))
