@@ -526,7 +526,8 @@ def part_pole_soft(duration: float = 0.8) -> None:
     cell hook, a pole hinge 10 × softer than the hook's (``pole_factor=0.1``) and a free
     pole (0) at the paper's Δs 0.0303 (hook-slip rates over 0.15 s), τ = −4 with the soft
     pole at Δs 0.0303, 0.04 and 0.0714 over ``duration``, and τ = −6 (Δs 0.0303, 0.0714)
-    and −8 (0.0714), where it wraps (8 runs, ~15 min CPU)."""
+    and −8 (0.0714), where it wraps; then the slip rates with ``pole_factor`` 0.3 and 0.5
+    and τ = −4 with 0.3 at three spacings (13 runs, ~25 min CPU)."""
     print(f"# pole_soft: mu = {PAPER_MU:g}, tau -4, gamma 0, hook_model cell")
     print(HDR)
     base = dict(shear_per_s=0.0, mu=PAPER_MU, dt=1e-3, adaptive=True, dt_max=1e-2,
@@ -538,6 +539,10 @@ def part_pole_soft(duration: float = 0.8) -> None:
     jobs += [(f"pole 0.1 ds{ds:g}", dict(base, ds_um=ds, pole_factor=0.1, duration=duration,
                                          out=0.01, torque_nnm=t))
              for ds, t in ((0.0303, -6.0), (0.0714, -6.0), (0.0714, -8.0))]
+    jobs += [(f"pole {f:g} ds{0.0303:g}", dict(base, ds_um=0.0303, pole_factor=f,
+                                             duration=0.15, out=0.0015)) for f in (0.3, 0.5)]
+    jobs += [(f"pole 0.3 ds{ds:g}", dict(base, ds_um=ds, pole_factor=0.3, duration=duration,
+                                         out=0.01)) for ds in (0.0303, 0.04, 0.0714)]
     for r in _pool(jobs):
         show(r)
         _extra(r)
