@@ -2,12 +2,13 @@
 
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/sim_flexible_physics.py [part ...]``
 with parts ``wrap pull critical critical_coarse paper converge cost`` (water) and ``fig6
-fig6_long fig6_cell fig6_cell_more cell_converge pole_soft explicit_ref fig6_converge
-fig6_converge_fine hook_slip hook_stiff hook_stiff_map body_dense shear_low local_drag``
-(the paper's table viscosity μ = 1e-4, where the Figure-6 result lives; see below).
-Default: all (many hours on 2 cores; ``fig6`` alone is 2.6 h of CPU).  Every part prints
-a table; the ``critical*`` parts also write ``$SIM_FLEXIBLE_OUT/sim_flexible_map_ds*.csv``
-and ``.png`` (Figure-6D-style maps; default folder /tmp/sim_flexible).
+fig6_long fig6_cell fig6_cell_more cell_converge cell_slip pole_soft explicit_ref
+fig6_converge fig6_converge_fine hook_slip hook_stiff hook_stiff_map body_dense shear_low
+local_drag`` (the paper's table viscosity μ = 1e-4, where the Figure-6 result lives; see
+below).  Default: all (many hours on 2 cores; ``fig6`` alone is 2.6 h of CPU).  Every part
+prints a table; the ``critical*`` parts also write
+``$SIM_FLEXIBLE_OUT/sim_flexible_map_ds*.csv`` and ``.png`` (Figure-6D-style maps; default
+folder /tmp/sim_flexible).
 
 Settings (stated, not hidden): water μ = 1e-6 g/(µm·s) (the viscosity decided in part 1),
 Δs = 0.05 µm (101 nodes, hook = 2 hinges) or 0.1 µm (51 nodes, hook = 1 hinge), the hook
@@ -100,11 +101,15 @@ def show(r: dict) -> None:
           f"{r['wall_s']:7.1f}", flush=True)
 
 
-def _pool(jobs):
+FIG6_TORQUES = (-2.0, -3.0, -3.5, -4.0, -5.0)
+
+
+def _pool(jobs, fn=None):
+    """Run ``fn`` (default :func:`_job`) over ``jobs`` in 2 processes, results in order."""
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(max_workers=2) as ex:
-        futs = [ex.submit(_job, j) for j in jobs]
+        futs = [ex.submit(fn or _job, j) for j in jobs]
         return [f.result() for f in futs]
 
 
@@ -189,7 +194,7 @@ def part_fig6(duration: float = 0.8) -> None:
     print(f"# fig6: mu = {PAPER_MU:g}, {duration} s, ds 0.0714, adaptive")
     t0 = time.perf_counter()
     OUT.mkdir(parents=True, exist_ok=True)
-    torques = [-2.0, -3.0, -3.5, -4.0, -5.0]
+    torques = list(FIG6_TORQUES)
     kw = dict(workers=2, duration_s=duration, mu=PAPER_MU, output_interval_s=duration / 80)
     still = sweep({"torque_nnm": torques, "shear_per_s": [0.0],
                    "phase_deg": [0.0, 90.0, 180.0, 270.0]}, **kw)
@@ -477,9 +482,6 @@ def part_fig6_cell_more(duration: float = 0.8) -> None:
     print(f"# wall {time.perf_counter() - t0:.0f} s")
 
 
-FIG6_TORQUES = (-2.0, -3.0, -3.5, -4.0, -5.0)
-
-
 def _cell_report(tab, png: Path, duration: float) -> None:
     """Cell-hook map against the stored hinge map at the same points: modes, thresholds,
     counts; writes the map."""
@@ -519,6 +521,20 @@ def part_cell_converge(duration: float = 0.8) -> None:
     print(tab[["torque_nnm", "shear_per_s", "phase_deg", "mode", "winding_turns",
                "max_winding_turns", "first_wrapped_s", "wall_s"]].round(2).to_string(
         index=False))
+
+
+def part_cell_slip() -> None:
+    """The cell hook at τ = −4, γ = 0: the slip rates at the paper's Δs 0.0303 over 0.15 s
+    and the outcome over 0.8 s, and the wrap at Δs 0.04 (3 runs, ~35 min CPU)."""
+    print(f"# cell_slip: mu = {PAPER_MU:g}, tau -4, gamma 0, hook_model cell")
+    print(HDR)
+    base = dict(shear_per_s=0.0, mu=PAPER_MU, dt=1e-3, adaptive=True, dt_max=1e-2,
+                torque_nnm=-4.0, hook_model="cell", out=0.01)
+    jobs = [(f"cell ds{ds:g}", dict(base, ds_um=ds, duration=t))
+            for ds, t in ((0.0303, 0.15), (0.0303, 0.8), (0.04, 0.8))]
+    for r in _pool(jobs):
+        show(r)
+        _extra(r)
 
 
 def part_pole_soft(duration: float = 0.8) -> None:
@@ -594,7 +610,6 @@ def _explicit_chunks(label: str, *, ds: float, duration: float, chunk: float,
                      "motor_hz": _time_mean(df, "motor_rate_hz"),
                      "helix_hz": _time_mean(df, "filament_rate_hz"),
                      "winding": ob["winding_turns"], "mode": df["mode"].iloc[-1],
-                     "wrapped_frac": float((df["mode"].iloc[1:] == "wrapped").mean()),
                      "body_disp": float(np.linalg.norm(s.c - np.asarray(p.center0))),
                      "body_um": np.round(s.c, 4).tolist(), "wall_s": time.perf_counter() - t0})
         r = rows[-1]
@@ -616,27 +631,21 @@ def part_explicit_ref(duration: float = 0.8) -> None:
     −82 vs helix −2.2 Hz over the first 0.15 s, pull at 0.8 s) and at Δs 0.0714 (2 hinges;
     semi-implicit: −6.6 vs −2.4 Hz, wrapped from 0.45 s).  Rates are time means over each
     0.05-s chunk; one process per spacing (about 40 and 20 min)."""
-    from concurrent.futures import ProcessPoolExecutor
-
     print(f"# explicit_ref: forward Euler, mu = {PAPER_MU:g}, tau -4, gamma 0, {duration} s")
     jobs = [dict(label=f"explicit ds{ds:g}", ds=ds, duration=duration, chunk=0.05,
                  wall_cap=float(os.environ.get("EXPLICIT_WALL_CAP_S", 6000)))
             for ds in (0.0303, 0.0714)]
-    with ProcessPoolExecutor(max_workers=2) as ex:
-        res = list(ex.map(_explicit_job, jobs))
-    for rows in res:
-        if not rows:
-            continue
+    for rows in _pool(jobs, _explicit_job):
         first = [r for r in rows if r["t_end"] <= 0.15 + 1e-9]
-        w = np.array([r["t_end"] for r in first])
-        if len(first):
-            m = np.mean([r["motor_hz"] for r in first])
-            h = np.mean([r["helix_hz"] for r in first])
-            print(f"# {rows[0]['label']}: first {w[-1]:.2f} s motor {m:.2f} Hz, helix "
-                  f"{h:.2f} Hz, ratio {m / h:.1f}; at {rows[-1]['t_end']:.2f} s "
-                  f"{rows[-1]['mode']}, winding {rows[-1]['winding']:.3f}, body at "
-                  f"{rows[-1]['body_um']} µm, {rows[-1]['steps']} steps, "
-                  f"{rows[-1]['wall_s']:.0f} s")
+        if not first:
+            continue
+        m = np.mean([r["motor_hz"] for r in first])
+        h = np.mean([r["helix_hz"] for r in first])
+        last = rows[-1]
+        print(f"# {last['label']}: first {first[-1]['t_end']:.2f} s motor {m:.2f} Hz, helix "
+              f"{h:.2f} Hz, ratio {m / h:.1f}; at {last['t_end']:.2f} s {last['mode']}, "
+              f"winding {last['winding']:.3f}, body at {last['body_um']} µm, "
+              f"{last['steps']} steps, {last['wall_s']:.0f} s")
 
 
 def part_converge(duration: float = 0.02) -> None:
@@ -671,7 +680,8 @@ def part_cost(n: int = 20) -> None:
 
 PARTS = {"fig6": part_fig6, "fig6_long": part_fig6_long, "fig6_cell": part_fig6_cell,
          "fig6_cell_more": part_fig6_cell_more,
-         "cell_converge": part_cell_converge, "pole_soft": part_pole_soft,
+         "cell_converge": part_cell_converge, "cell_slip": part_cell_slip,
+         "pole_soft": part_pole_soft,
          "fig6_converge": part_fig6_converge,
          "fig6_converge_fine": part_fig6_converge_fine, "hook_slip": part_hook_slip,
          "hook_stiff": part_hook_stiff, "explicit_ref": part_explicit_ref,
