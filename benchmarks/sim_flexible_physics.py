@@ -2,8 +2,9 @@
 
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/sim_flexible_physics.py [part ...]``
 with parts ``wrap pull critical critical_coarse paper converge cost`` (water) and ``fig6
-fig6_long fig6_cell fig6_cell_more cell_converge cell_slip pole_soft explicit_ref
-fig6_converge fig6_converge_fine hook_slip hook_stiff hook_stiff_map body_dense shear_low
+fig6_long fig6_cell fig6_cell_more fig6_fine fig6_fine_more fig6_fine_pull cell_converge
+cell_slip pole_soft explicit_ref fig6_converge fig6_converge_fine hook_slip hook_stiff
+hook_stiff_map body_dense shear_low
 local_drag`` (the paper's table viscosity μ = 1e-4, where the Figure-6 result lives; see
 below).  Default: all (many hours on 2 cores; ``fig6`` alone is 2.6 h of CPU).  Every part
 prints a table; the ``critical*`` parts also write
@@ -523,6 +524,54 @@ def part_cell_converge(duration: float = 0.8) -> None:
         index=False))
 
 
+def part_fig6_fine(duration: float = 0.8) -> None:
+    """Is the map's threshold band converged in Δs?  τ = −3 and −4 at γ = 20 and 50,
+    phases 0, 90, 180, 270°, with the map's own (``hinge``) hook at Δs 0.05 against the
+    stored Δs 0.0714 map at the same points (16 runs, 24 min on 2 cores)."""
+    pts = [(t, g, p) for g in (20.0, 50.0) for t in (-3.0, -4.0)
+           for p in (0.0, 90.0, 180.0, 270.0)]
+    _fine(pts, "fig6_fine", duration)
+
+
+def part_fig6_fine_more(duration: float = 0.8) -> None:
+    """The cells that decide the thresholds at Δs 0.05: the other four τ = −4, γ = 50
+    phases, the phases that stay pull at 0.0714 for τ = −5, γ = 20 (225°) and τ = −3.5,
+    γ = 50 (315°), and τ = −3, −3.5 in still fluid (8 runs)."""
+    pts = [(-4.0, 50.0, p) for p in (45.0, 135.0, 225.0, 315.0)]
+    pts += [(-5.0, 20.0, 225.0), (-3.5, 50.0, 315.0), (-3.0, 0.0, 0.0), (-3.5, 0.0, 0.0)]
+    _fine(pts, "fig6_fine_more", duration)
+
+
+def part_fig6_fine_pull(duration: float = 0.8) -> None:
+    """τ = −2 (where Figure 6 has pull at every shear rate) at γ = 20 and 50, all eight
+    phases, at Δs 0.05 (16 runs)."""
+    pts = [(-2.0, g, p) for g in (20.0, 50.0) for p in np.arange(8) * 45.0]
+    _fine(pts, "fig6_fine_pull", duration)
+
+
+def _fine(pts, name: str, duration: float) -> None:
+    """Run ``pts`` at Δs 0.05 and compare them cell by cell with the stored 0.0714 map."""
+    import pandas as pd
+
+    print(f"# {name}: mu = {PAPER_MU:g}, {duration} s, ds 0.05 vs the stored 0.0714 map")
+    OUT.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    tab = sweep(pts, workers=2, duration_s=duration, mu=PAPER_MU, output_interval_s=0.01,
+                ds_um=0.05, out_csv=OUT / f"sim_flexible_{name}.csv")
+    key = ["torque_nnm", "shear_per_s", "phase_deg"]
+    ref = pd.read_csv(Path(__file__).with_name("sim_flexible_fig6.csv")).set_index(key)
+    j = tab.set_index(key).join(ref[["mode", "winding_turns", "first_wrapped_s"]]
+                                .add_suffix("_0714"))
+    print(j[["mode", "mode_0714", "winding_turns", "winding_turns_0714", "first_wrapped_s",
+             "first_wrapped_s_0714", "wall_s"]].round(2).reset_index().to_string(index=False))
+    print(f"# modes equal to ds 0.0714: {int((j['mode'] == j['mode_0714']).sum())}/{len(j)}")
+    for col in ("mode", "mode_0714"):
+        c = j[col].groupby(["shear_per_s", "torque_nnm"]).agg(
+            lambda m: f"{int((m == 'wrapped').sum())}/{len(m)}")
+        print(f"# phases wrapped, {col}:\n{c.unstack('shear_per_s').to_string()}")
+    print(f"# wall {time.perf_counter() - t0:.0f} s")
+
+
 def part_cell_slip() -> None:
     """The cell hook at τ = −4, γ = 0: the slip rates at the paper's Δs 0.0303 over 0.15 s
     and the outcome over 0.8 s, and the wrap at Δs 0.04 (3 runs, ~35 min CPU)."""
@@ -681,7 +730,8 @@ def part_cost(n: int = 20) -> None:
 PARTS = {"fig6": part_fig6, "fig6_long": part_fig6_long, "fig6_cell": part_fig6_cell,
          "fig6_cell_more": part_fig6_cell_more,
          "cell_converge": part_cell_converge, "cell_slip": part_cell_slip,
-         "pole_soft": part_pole_soft,
+         "pole_soft": part_pole_soft, "fig6_fine": part_fig6_fine,
+         "fig6_fine_more": part_fig6_fine_more, "fig6_fine_pull": part_fig6_fine_pull,
          "fig6_converge": part_fig6_converge,
          "fig6_converge_fine": part_fig6_converge_fine, "hook_slip": part_hook_slip,
          "hook_stiff": part_hook_stiff, "explicit_ref": part_explicit_ref,
