@@ -2,9 +2,9 @@
 
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/sim_flexible_physics.py [part ...]``
 with parts ``wrap pull critical critical_coarse paper converge cost`` (water) and ``fig6
-fig6_long fig6_cell fig6_cell_more fig6_fine fig6_fine_more fig6_fine_pull cell_converge
-cell_slip pole_soft explicit_ref fig6_converge fig6_converge_fine hook_slip hook_stiff
-hook_stiff_map body_dense shear_low
+fig6_long fig6_cell fig6_cell_more fig6_fine fig6_fine_more fig6_fine_pull fig6_fine_top
+cell_converge cell_slip pole_soft explicit_ref fig6_converge fig6_converge_fine hook_slip
+hook_stiff hook_stiff_map body_dense shear_low
 local_drag`` (the paper's table viscosity μ = 1e-4, where the Figure-6 result lives; see
 below).  Default: all (many hours on 2 cores; ``fig6`` alone is 2.6 h of CPU).  Every part
 prints a table; the ``critical*`` parts also write
@@ -549,6 +549,12 @@ def part_fig6_fine_pull(duration: float = 0.8) -> None:
     _fine(pts, "fig6_fine_pull", duration)
 
 
+def part_fig6_fine_top(duration: float = 0.8) -> None:
+    """τ = −5, γ = 50 (all eight phases) at Δs 0.05: the top of the grid, which with
+    ``fig6_fine_more`` decides the γ = 50 threshold at that spacing (8 runs)."""
+    _fine([(-5.0, 50.0, p) for p in np.arange(8) * 45.0], "fig6_fine_top", duration)
+
+
 def _fine(pts, name: str, duration: float) -> None:
     """Run ``pts`` at Δs 0.05 and compare them cell by cell with the stored 0.0714 map."""
     import pandas as pd
@@ -732,6 +738,7 @@ PARTS = {"fig6": part_fig6, "fig6_long": part_fig6_long, "fig6_cell": part_fig6_
          "cell_converge": part_cell_converge, "cell_slip": part_cell_slip,
          "pole_soft": part_pole_soft, "fig6_fine": part_fig6_fine,
          "fig6_fine_more": part_fig6_fine_more, "fig6_fine_pull": part_fig6_fine_pull,
+         "fig6_fine_top": part_fig6_fine_top,
          "fig6_converge": part_fig6_converge,
          "fig6_converge_fine": part_fig6_converge_fine, "hook_slip": part_hook_slip,
          "hook_stiff": part_hook_stiff, "explicit_ref": part_explicit_ref,
