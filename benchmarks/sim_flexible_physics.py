@@ -483,30 +483,41 @@ def part_fig6_cell_more(duration: float = 0.8) -> None:
     print(f"# wall {time.perf_counter() - t0:.0f} s")
 
 
+def _vs_stored(tab, suffix: str, show: list[str]):
+    """``tab`` joined cell by cell with the stored Δs 0.0714 hinge map (its ``mode``,
+    ``winding_turns`` and ``first_wrapped_s`` get ``suffix``); prints ``show`` and how many
+    modes agree."""
+    import pandas as pd
+
+    key = ["torque_nnm", "shear_per_s", "phase_deg"]
+    ref = pd.read_csv(Path(__file__).with_name("sim_flexible_fig6.csv")).set_index(key)
+    j = tab.set_index(key).join(ref[["mode", "winding_turns", "first_wrapped_s"]]
+                                .add_suffix(suffix))
+    print(j[show].round(2).reset_index().to_string(index=False))
+    print(f"# modes equal to the stored map: {int((j['mode'] == j['mode' + suffix]).sum())}"
+          f"/{len(j)}")
+    return j
+
+
+def _wrapped_counts(modes, by: list[str]):
+    """'wrapped/total' per group of ``modes`` (a Series indexed or grouped by ``by``)."""
+    return modes.groupby(by).agg(lambda m: f"{int((m == 'wrapped').sum())}/{len(m)}")
+
+
 def _cell_report(tab, png: Path, duration: float) -> None:
     """Cell-hook map against the stored hinge map at the same points: modes, thresholds,
     counts; writes the map."""
-    import pandas as pd
-
     from bacttrack.sim.steppers import critical_torque, plot_mode_map
 
-    key = ["torque_nnm", "shear_per_s", "phase_deg"]
-    ref = Path(__file__).with_name("sim_flexible_fig6.csv")
-    if ref.exists():
-        r = pd.read_csv(ref).set_index(key)
-        j = tab.set_index(key).join(r[["mode", "winding_turns"]].add_suffix("_hinge"))
-        print(j[["mode", "mode_hinge", "winding_turns", "winding_turns_hinge",
-                 "first_wrapped_s", "wall_s"]].round(2).reset_index().to_string(index=False))
-        same = int((j["mode"] == j["mode_hinge"]).sum())
-        print(f"# modes equal to the hinge map: {same}/{len(j)}")
-        print("# hinge map at the same points")
-        print(critical_torque(j["mode_hinge"].rename("mode").reset_index()).to_string(
-            index=False))
+    j = _vs_stored(tab, "_hinge", ["mode", "mode_hinge", "winding_turns",
+                                   "winding_turns_hinge", "first_wrapped_s", "wall_s"])
+    print("# hinge map at the same points")
+    print(critical_torque(j["mode_hinge"].rename("mode").reset_index()).to_string(index=False))
     print("# cell hook")
     print(critical_torque(tab).to_string(index=False))
-    counts = tab.assign(abs_torque=tab["torque_nnm"].abs()).groupby(
-        ["abs_torque", "shear_per_s"])["mode"].agg(
-        lambda m: f"{int((m == 'wrapped').sum())}/{len(m)}")
+    counts = _wrapped_counts(tab.assign(abs_torque=tab["torque_nnm"].abs())
+                             .set_index(["abs_torque", "shear_per_s"])["mode"],
+                             ["abs_torque", "shear_per_s"])
     print(counts.unstack("shear_per_s").to_string())
     plot_mode_map(tab, png,
                   title=f"flexible model, hook_model cell, μ = {PAPER_MU:g}, {duration} s")
@@ -556,7 +567,9 @@ def part_fig6_fine_top(duration: float = 0.8) -> None:
 
 
 def _fine(pts, name: str, duration: float) -> None:
-    """Run ``pts`` at Δs 0.05 and compare them cell by cell with the stored 0.0714 map."""
+    """Run ``pts`` at Δs 0.05, compare them cell by cell with the stored 0.0714 map, and
+    merge them (column ``part`` = ``name``) into ``sim_flexible_fig6_fine.csv``, the table
+    of every ``fig6_fine*`` part."""
     import pandas as pd
 
     print(f"# {name}: mu = {PAPER_MU:g}, {duration} s, ds 0.05 vs the stored 0.0714 map")
@@ -564,17 +577,19 @@ def _fine(pts, name: str, duration: float) -> None:
     t0 = time.perf_counter()
     tab = sweep(pts, workers=2, duration_s=duration, mu=PAPER_MU, output_interval_s=0.01,
                 ds_um=0.05, out_csv=OUT / f"sim_flexible_{name}.csv")
-    key = ["torque_nnm", "shear_per_s", "phase_deg"]
-    ref = pd.read_csv(Path(__file__).with_name("sim_flexible_fig6.csv")).set_index(key)
-    j = tab.set_index(key).join(ref[["mode", "winding_turns", "first_wrapped_s"]]
-                                .add_suffix("_0714"))
-    print(j[["mode", "mode_0714", "winding_turns", "winding_turns_0714", "first_wrapped_s",
-             "first_wrapped_s_0714", "wall_s"]].round(2).reset_index().to_string(index=False))
-    print(f"# modes equal to ds 0.0714: {int((j['mode'] == j['mode_0714']).sum())}/{len(j)}")
+    j = _vs_stored(tab, "_0714", ["mode", "mode_0714", "winding_turns", "winding_turns_0714",
+                                  "first_wrapped_s", "first_wrapped_s_0714", "wall_s"])
     for col in ("mode", "mode_0714"):
-        c = j[col].groupby(["shear_per_s", "torque_nnm"]).agg(
-            lambda m: f"{int((m == 'wrapped').sum())}/{len(m)}")
+        c = _wrapped_counts(j[col], ["shear_per_s", "torque_nnm"])
         print(f"# phases wrapped, {col}:\n{c.unstack('shear_per_s').to_string()}")
+    merged = OUT / "sim_flexible_fig6_fine.csv"
+    rows = tab.assign(part=name)
+    rows.insert(3, "ds_um", 0.05)
+    if merged.exists():
+        old = pd.read_csv(merged)
+        rows = pd.concat([old[old["part"] != name], rows], ignore_index=True)
+    rows.sort_values(["shear_per_s", "torque_nnm", "phase_deg"], ignore_index=True).to_csv(
+        merged, index=False)
     print(f"# wall {time.perf_counter() - t0:.0f} s")
 
 
