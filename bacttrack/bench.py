@@ -238,6 +238,7 @@ SUITE_COLUMNS = (  # (score key, header, format, scale)
     ("body_recall", "recall", "{:.3f}", 1.0),
     ("paired_fraction", "paired", "{:.3f}", 1.0),
     ("own_bundle", "own", "{:.4f}", 1.0),
+    ("own_bundle_all", "own_all", "{:.4f}", 1.0),  # out of focus too; no target
     ("frame_accuracy", "frame", "{:.4f}", 1.0),
     ("run_accuracy", "run", "{:.3f}", 1.0),
     ("identity_per_1000", "id/1k", "{:.1f}", 1.0),
@@ -248,8 +249,9 @@ SUITE_COLUMNS = (  # (score key, header, format, scale)
 def format_suite_table(results: list[dict[str, Any]]) -> str:
     """The suite as a table; a ``*`` marks a figure that misses its target.
 
-    Columns: body recall, in-focus cell-frames paired, own bundle, frame-label accuracy
-    (paired frames), run-label accuracy (runs >= 10 frames), identity swaps + fragments per
+    Columns: body recall, in-focus cell-frames paired, own bundle (of those paired; own_all:
+    of every paired frame, out of focus too), frame-label accuracy (paired frames),
+    run-label accuracy (runs >= 10 frames), identity swaps + fragments per
     1000 matched cell-frames, max difference of the run shares per mode (points).
     """
     head = (

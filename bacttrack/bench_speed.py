@@ -590,8 +590,14 @@ def _summarise(
         "ratio_process": _median(
             [p["wall_s"] / x["reference_s"] for p, x in zip(proc, inp, strict=True)]
         ),
+        # the run's wait for its figures (drawn beside the tables and the report, by a
+        # worker process on >= 2 cores): their cost on the critical path
         "figures_share": _median(
             [x["wall_time_s"].get("plots", 0.0) / x["wall_time_s"]["total"] for x in inp]
+        ),
+        # the drawing itself, wherever it ran, against the whole run
+        "figures_drawing_share": _median(
+            [x["wall_time_s"].get("plots_drawing", 0.0) / x["wall_time_s"]["total"] for x in inp]
         ),
         # report.html (figures and cell crops embedded): its own stage, its own share
         "report_share": _median(
@@ -681,8 +687,9 @@ def format_speed(res: dict[str, Any]) -> str:
         f"CPU time {f['run_process_cpu_s']:.2f} s",
         f"  CPU time (all threads) / reference's: in-process {f['cpu_ratio_inprocess']:.2f} x, "
         f"process {f['cpu_ratio_process']:.2f} x",
-        f"  figures' share of the run: {100 * f['figures_share']:.1f} %{mark('figures_share')}"
-        f" (report.html a further {100 * f['report_share']:.1f} %)",
+        f"  figures' share of the run (time waited for them): {100 * f['figures_share']:.1f} %"
+        f"{mark('figures_share')}; drawing them took {100 * f['figures_drawing_share']:.1f} %"
+        f" of the run's wall time, overlapped (report.html {100 * f['report_share']:.1f} %)",
         f"  peak RSS (process): {f['peak_rss_gb']:.2f} GB{mark('peak_rss_gb')}",
         "  stages (s): " + ", ".join(f"{k} {v:.2f}" for k, v in res["stages_s"].items()),
     ]

@@ -482,7 +482,8 @@ def score_analysis(
     dict
         ``body_recall`` (visible in-focus truth cell-frames with a found body within
         ``max_dist_um``), ``paired_fraction`` (in-focus matched cell-frames with a bundle
-        partner), ``own_bundle`` (paired frames with the cell's own bundle),
+        partner), ``own_bundle`` (of those paired, the frames with the cell's own bundle;
+        ``own_bundle_all``: over every paired matched frame, out of focus too),
         ``frame_accuracy`` (per-frame mode over paired in-focus frames), ``run_accuracy``
         (label of runs >= ``min_run_frames`` vs the true mode of most of their frames),
         ``swaps_per_1000``, ``fragments_per_1000``, ``identity_per_1000`` (their sum, per
@@ -511,7 +512,10 @@ def score_analysis(
         "body_recall": body["recall"],
         "body_rmse_um": body["rmse_isolated_um"],
         "paired_fraction": float(focus["flag_x_um"].notna().mean()) if len(focus) else np.nan,
-        "own_bundle": modes["own_bundle"],
+        # own bundle over the frames the paired fraction and frame labels are scored on
+        # (in focus, bundle inside the field); over every paired frame as own_bundle_all
+        "own_bundle": own_bundle_fraction(focus, truth),
+        "own_bundle_all": modes["own_bundle"],
         "frame_accuracy": modes["frame_accuracy"],
         "run_accuracy": modes["run_accuracy"],
         "unknown_runs": modes["unknown_runs"],

@@ -4,7 +4,7 @@ With ``LinkParams.predictive`` and a drift velocity, positions are linked in the
 co-moving with the flow (drift x t subtracted, restored afterwards), so the search
 range only has to cover the swimming speed relative to the flow.
 
-After trackpy's frame-to-frame linking, two steps in the manner of LAP trackers
+After trackpy's frame-to-frame linking, three steps in the manner of LAP trackers
 (Jaqaman et al. 2008; TrackMate, laptrack):
 
 1. **Crossings**: where two tracks come closer than ``crossing_distance_um``, both are
@@ -17,7 +17,15 @@ After trackpy's frame-to-frame linking, two steps in the manner of LAP trackers
    fitted over ``gap_fit_frames``) in units of a gate that widens with the gap
    (``gap_base_um + gap_speed_um_s x gap``), plus appearance terms: integrated intensity
    and area ratios (log) and the body orientation difference. Joins with a cost above 1
-   (outside the gate, or too unlike) are not made.
+   (outside the gate, or too unlike) are not made. A second assignment then joins ends
+   and starts dimmer than ``dim_intensity_fraction`` x the median detection (a cell out
+   of focus) over gaps up to ``dim_gap_frames``.
+3. **Merges**: a cell touching another is detected with it as one blob; its track ends
+   beside the blob's track and a new one starts where they part, up to
+   ``merge_bridge_frames`` later. The two are joined, with which cell leaves the blob on
+   which track decided by motion and appearance (:func:`bacttrack.gaps.bridge_merges`).
+
+Gap closing and merge bridging live in :mod:`bacttrack.gaps`.
 """
 
 from __future__ import annotations
@@ -31,6 +39,7 @@ from trackpy.linking import SubnetOversizeException
 
 from .detect import DETECTION_COLUMNS
 from .errors import InputError
+from .gaps import _line, _look, _mismatch, _seg, _unlike, bridge_merges, close_gaps_lap
 from .params import LinkParams
 
 __all__ = ["TRACK_COLUMNS", "empty_tracks", "link_channel"]
@@ -160,6 +169,13 @@ def _link_in_frame(
                 fps=fps,
             )
         linked = close_gaps_lap(linked, params=params, fps=fps).drop(columns="_orig")
+        linked = bridge_merges(
+            linked,
+            max_frames=params.merge_bridge_frames,
+            radius_um=params.merge_radius_um,
+            fit_frames=params.gap_fit_frames,
+            fps=fps,
+        )
     return _finish(linked.drop(columns=["_x", "_y"]), params.min_track_frames)
 
 
@@ -229,48 +245,6 @@ def _encounters(df: pd.DataFrame, distance_um: float) -> pd.DataFrame:
     return out.sort_values("best", ignore_index=True)[cols]
 
 
-def _line(rows: pd.DataFrame, t_ref: float, fps: float) -> np.ndarray | None:
-    """Least-squares line of ``_x, _y`` against time; position and velocity at t_ref."""
-    if len(rows) < 3:
-        return None
-    t = (rows["frame"].to_numpy(float) - t_ref) / fps
-    A = np.column_stack([np.ones_like(t), t])
-    coef, *_ = np.linalg.lstsq(A, rows[["_x", "_y"]].to_numpy(float), rcond=None)
-    return coef  # [[x0, y0], [vx, vy]]
-
-
-def _look(rows: pd.DataFrame) -> dict[str, float]:
-    """Appearance of a stretch of track: median intensity and area, axis (doubled angle)."""
-    out: dict[str, float] = {}
-    for col in ("intensity", "area_px"):
-        if col in rows:
-            out[col] = float(np.nanmedian(rows[col].to_numpy(float)))
-    if "orientation_deg" in rows:
-        z = np.nanmean(np.exp(2j * np.radians(rows["orientation_deg"].to_numpy(float))))
-        out["orient"] = float(np.degrees(np.angle(z)) / 2.0)
-    return out
-
-
-def _unlike(a: dict[str, float], b: dict[str, float]) -> float:
-    """Squared appearance change: factor 2 in intensity or area, or 30° of axis, cost 1."""
-    cost = 0.0
-    for col in ("intensity", "area_px"):
-        if col in a and col in b and a[col] > 0 and b[col] > 0:
-            cost += (np.log(a[col] / b[col]) / np.log(2.0)) ** 2
-    if "orient" in a and "orient" in b and np.isfinite(a["orient"]) and np.isfinite(b["orient"]):
-        dth = abs(((a["orient"] - b["orient"]) + 90.0) % 180.0 - 90.0)
-        cost += (dth / 30.0) ** 2
-    return cost
-
-
-def _seg(df: pd.DataFrame, idx: np.ndarray, fr: np.ndarray, a: int, b: int) -> pd.DataFrame:
-    return df.iloc[idx[(fr >= a) & (fr <= b)]]
-
-
-# motion residual scale of the encounter test (µm): localisation and swimming jitter
-ENCOUNTER_SIGMA_UM = 0.2
-
-
 def resolve_encounters(
     df: pd.DataFrame, *, distance_um: float, fit_frames: int = 6, fps: float = 100.0
 ) -> pd.DataFrame:
@@ -305,9 +279,7 @@ def resolve_encounters(
         span = max(f2 - f1 + 2, 2) / fps  # velocity mismatch weighed over the encounter
 
         def mismatch(p, q, span=span):
-            dp = np.hypot(*(p[0] - q[0]))
-            dv = np.hypot(*(p[1] - q[1])) * span
-            return (dp**2 + dv**2) / ENCOUNTER_SIGMA_UM**2
+            return _mismatch(p, q, span)
 
         looks = [_look(x) for x in (pre_a, pre_b, post_a, post_b)]
         straight = mismatch(la, ma) + mismatch(lb, mb)
@@ -389,154 +361,6 @@ def _apply_cuts(df: pd.DataFrame, cuts: pd.DataFrame) -> pd.DataFrame:
     piece = np.searchsorted(ckey, rkey, side="left") - np.searchsorted(ckey, part * span)
     key = pd.MultiIndex.from_arrays([df["particle"].to_numpy(), piece])
     return df.assign(particle=pd.factorize(key)[0].astype(np.int64))
-
-
-# --------------------------------------------------------------------------- gap closing
-
-
-def _end_states(df: pd.DataFrame, k: int, fps: float, *, tail: bool) -> pd.DataFrame:
-    """Per particle: end (or start) frame, fitted position and velocity, appearance."""
-    g = df.groupby("particle", sort=True)
-    part = g.tail(k) if tail else g.head(k)
-    ref = g["frame"].max() if tail else g["frame"].min()
-    t = (part["frame"].to_numpy() - ref.reindex(part["particle"]).to_numpy()) / fps
-    s = pd.DataFrame(
-        {
-            "particle": part["particle"].to_numpy(),
-            "t": t,
-            "tt": t * t,
-            "x": part["_x"].to_numpy(float),
-            "y": part["_y"].to_numpy(float),
-            "tx": t * part["_x"].to_numpy(float),
-            "ty": t * part["_y"].to_numpy(float),
-        }
-    )
-    m = s.groupby("particle").agg(
-        n=("t", "size"),
-        t=("t", "mean"),
-        tt=("tt", "mean"),
-        x=("x", "mean"),
-        y=("y", "mean"),
-        tx=("tx", "mean"),
-        ty=("ty", "mean"),
-    )
-    var = m["tt"] - m["t"] ** 2
-    ok = (m["n"] >= 2) & (var > 0)
-    safe = var.where(ok, 1.0)
-    vx = ((m["tx"] - m["t"] * m["x"]) / safe).where(ok, 0.0)
-    vy = ((m["ty"] - m["t"] * m["y"]) / safe).where(ok, 0.0)
-    out = pd.DataFrame(
-        {
-            "frame": ref.reindex(m.index).to_numpy(),
-            "x": (m["x"] - vx * m["t"]).to_numpy(),  # fitted position at the end frame
-            "y": (m["y"] - vy * m["t"]).to_numpy(),
-            "vx": vx.to_numpy(),
-            "vy": vy.to_numpy(),
-            "n": m["n"].to_numpy(),
-        },
-        index=m.index,
-    )
-    for col in ("intensity", "area_px"):
-        if col in part:
-            out[col] = part.groupby("particle")[col].median().reindex(m.index).to_numpy()
-    if "orientation_deg" in part:
-        dbl = np.exp(2j * np.radians(part["orientation_deg"].to_numpy(float)))
-        mean = pd.Series(dbl, index=part["particle"].to_numpy()).groupby(level=0).mean()
-        out["orient"] = np.degrees(np.angle(mean.reindex(m.index).to_numpy())) / 2.0
-    return out
-
-
-def _appearance_cost(a: pd.DataFrame, b: pd.DataFrame) -> np.ndarray:
-    """Unlikeness of two track ends: log intensity and area ratios, orientation change.
-
-    Scales: a factor 2 in intensity or area costs 0.25 each (focus changes dim a cell by
-    that much within a few frames, and two touching cells are one blob of twice the
-    size); a 90° orientation change costs 0.5.
-    """
-    cost = np.zeros(len(a))
-    for col in ("intensity", "area_px"):
-        if col in a and col in b:
-            ra = np.abs(
-                np.log(
-                    np.clip(a[col].to_numpy(float), 1e-9, None)
-                    / np.clip(b[col].to_numpy(float), 1e-9, None)
-                )
-            )
-            cost += np.where(np.isfinite(ra), 0.25 * ra / np.log(2.0), 0.0)
-    if "orient" in a and "orient" in b:
-        dth = np.abs(((a["orient"].to_numpy() - b["orient"].to_numpy()) + 90.0) % 180.0 - 90.0)
-        cost += np.where(np.isfinite(dth), 0.5 * dth / 90.0, 0.0)
-    return cost
-
-
-KEEP_COST = 0.5
-
-
-def close_gaps_lap(linked: pd.DataFrame, *, params: LinkParams, fps: float) -> pd.DataFrame:
-    """Join track ends to later track starts by one linear assignment (see module doc)."""
-    from scipy.optimize import linear_sum_assignment
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    if linked["particle"].nunique() < 2:
-        return linked
-    df = linked.sort_values(["particle", "frame"], kind="stable")
-    ends = _end_states(df, params.gap_fit_frames, fps, tail=True)
-    starts = _end_states(df, params.gap_fit_frames, fps, tail=False)
-    cand = []
-    for gap in range(1, params.gap_close_frames + 2):
-        e = ends.reset_index().assign(frame=lambda d, g=gap: d["frame"] + g)
-        c = e.merge(starts.reset_index(), on="frame", suffixes=("_a", "_b"))
-        c = c[c["particle_a"] != c["particle_b"]]
-        if len(c):
-            cand.append(c.assign(gap=gap))
-    if not cand:
-        return linked
-    c = pd.concat(cand, ignore_index=True)
-    dt = c["gap"].to_numpy() / fps
-    fx = c["x_a"] + c["vx_a"] * dt - c["x_b"]
-    fy = c["y_a"] + c["vy_a"] * dt - c["y_b"]
-    bx = c["x_b"] - c["vx_b"] * dt - c["x_a"]
-    by = c["y_b"] - c["vy_b"] * dt - c["y_a"]
-    res = 0.5 * (np.hypot(fx, fy) + np.hypot(bx, by)).to_numpy()
-    gate = params.gap_base_um + params.gap_speed_um_s * dt
-    a_side = c.filter(like="_a").rename(columns=lambda n: n[:-2])
-    b_side = c.filter(like="_b").rename(columns=lambda n: n[:-2])
-    cost = (res / gate) ** 2 + _appearance_cost(a_side, b_side)
-    if "_orig" in df:
-        # pieces of one trackpy track that a cut separated: trackpy's link is kept unless
-        # the swapped joins are better (cost of the original join at most KEEP_COST)
-        orig = df.groupby("particle")["_orig"].first()
-        same = orig.reindex(c["particle_a"]).to_numpy() == orig.reindex(c["particle_b"]).to_numpy()
-        cost = np.where(same, np.minimum(cost, KEEP_COST), cost)
-    ok = cost < 1.0
-    if not ok.any():
-        return linked
-    c, gain = c[ok].reset_index(drop=True), 1.0 - cost[ok]
-    ra, ia = np.unique(c["particle_a"].to_numpy(), return_inverse=True)
-    rb, ib = np.unique(c["particle_b"].to_numpy(), return_inverse=True)
-    graph = coo_matrix((np.ones(len(c)), (ia, len(ra) + ib)), shape=(len(ra) + len(rb),) * 2)
-    _, comp = connected_components(graph, directed=False)
-    joins = {}
-    edge_comp = comp[ia]
-    for k in np.unique(edge_comp):
-        idx = np.flatnonzero(edge_comp == k)
-        ua, ua_inv = np.unique(ia[idx], return_inverse=True)
-        ub, ub_inv = np.unique(ib[idx], return_inverse=True)
-        mat = np.zeros((len(ua), len(ub)))
-        mat[ua_inv, ub_inv] = gain[idx]
-        r, q = linear_sum_assignment(mat, maximize=True)
-        for i, j in zip(r, q, strict=True):
-            if mat[i, j] > 0:
-                joins[int(rb[ub[j]])] = int(ra[ua[i]])
-    # follow chains a <- b <- c back to their first track
-    root = {}
-    for b in sorted(joins, key=lambda p: starts.loc[p, "frame"]):
-        a = joins[b]
-        root[b] = root.get(a, a)
-    part = linked["particle"].to_numpy()
-    mapped = pd.Series(part).map(root).fillna(pd.Series(part)).to_numpy(np.int64)
-    return linked.assign(particle=mapped)
 
 
 def common_velocity(tracks: pd.DataFrame, *, fps: float) -> tuple[float, float]:

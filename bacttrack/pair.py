@@ -39,6 +39,12 @@ uniform (``1 / (2 pi |P|)``).
    paired frames for own-bundle accuracy and are off by default.
 5. A paired bundle track missed by the detector for at most ``fill_gap_frames`` frames
    (and detected on both sides) is interpolated over the gap (``flag_interpolated``).
+6. Longer unpaired stretches of a cell, up to ``carry_gap_frames`` (a bundle merged with
+   a neighbour's, lost out of focus, taken by another body), are bridged in the body's
+   frame: P on each side is turned with the body axis and blended, when the two sides
+   agree within ``carry_agree_um`` (:func:`carry_bundle`; ``flag_interpolated``, no
+   ``green_track_id``). A bundle stays at its pole through a push/pull reversal, so P
+   carries over while the velocity decides the mode.
 """
 
 from __future__ import annotations
@@ -459,6 +465,76 @@ def fill_bundle_gaps(paired: pd.DataFrame, green: pd.DataFrame, *, max_gap_frame
     return out.assign(flag_x_um=fx, flag_y_um=fy, flag_interpolated=interp, green_track_id=gid_out)
 
 
+def _rotate(px: np.ndarray, py: np.ndarray, deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    t = np.radians(deg)
+    c, s = np.cos(t), np.sin(t)
+    return c * px - s * py, s * px + c * py
+
+
+def _axis_turn(to_deg: np.ndarray, from_deg: np.ndarray) -> np.ndarray:
+    """Turn of the body axis (an angle mod 180°) in (-90°, 90°]; 0 where unknown."""
+    d = (np.asarray(to_deg, float) - from_deg + 90.0) % 180.0 - 90.0
+    return np.nan_to_num(d)
+
+
+def carry_bundle(
+    paired: pd.DataFrame,
+    orientation_deg: np.ndarray | None,
+    *,
+    max_gap_frames: int,
+    agree_um: float,
+    held: np.ndarray | None = None,
+) -> pd.DataFrame:
+    """Carry the bundle over longer gaps in the body's own frame of reference.
+
+    A bundle stays at its pole (a push/pull reversal flips the velocity, not P), so
+    where a cell is paired before and after a stretch of at most ``max_gap_frames``
+    unpaired frames (a bundle merged with a neighbour's, missed out of focus, or given
+    to another body), P of each side is turned with the body axis to every frame of the
+    gap and the two are blended linearly. The gap is filled only when the two sides
+    agree: P of the frame before, turned to the frame after, lies within ``agree_um`` of
+    P there (no wrapping or unwrapping, no pole change inside). Filled rows are marked
+    ``flag_interpolated`` and keep an empty ``green_track_id`` (no detection was seen
+    there); nothing is extrapolated past a track's first or last pair.
+
+    Parameters
+    ----------
+    paired : DataFrame
+        :func:`pair_tracks` rows sorted by ``cell_id, frame``.
+    orientation_deg : (N,) float ndarray or None
+        Body axis angle of every row (NaN where unknown; None: no turning).
+    held : (N,) bool ndarray, optional
+        Rows to leave unpaired whatever their neighbours (e.g. merged bodies).
+    """
+    fx = paired["flag_x_um"].to_numpy(float).copy()
+    found = np.isfinite(fx)
+    has = found
+    if found.all() or has.sum() < 2:
+        return paired
+    fy = paired["flag_y_um"].to_numpy(float).copy()
+    bx, by = paired["x_um"].to_numpy(float), paired["y_um"].to_numpy(float)
+    cell, frame = paired["cell_id"].to_numpy(), paired["frame"].to_numpy()
+    ori = np.zeros(len(fx)) if orientation_deg is None else np.asarray(orientation_deg, float)
+    px, py = fx - bx, fy - by
+    idx = np.flatnonzero(has)
+    a, b = idx[:-1], idx[1:]
+    gap = frame[b] - frame[a] - 1
+    ok = (cell[a] == cell[b]) & (b - a > 1) & (gap <= max_gap_frames)
+    qx, qy = _rotate(px[a], py[a], _axis_turn(ori[b], ori[a]))
+    ok &= np.hypot(qx - px[b], qy - py[b]) <= agree_um
+    interp = paired["flag_interpolated"].to_numpy(bool).copy()
+    for i, j in zip(a[ok], b[ok], strict=True):
+        rows = np.arange(i + 1, j)
+        rows = rows[~found[rows] if held is None else ~found[rows] & ~held[rows]]
+        w = (frame[rows] - frame[i]) / (frame[j] - frame[i])
+        ax, ay = _rotate(px[i], py[i], _axis_turn(ori[rows], ori[i]))
+        cx, cy = _rotate(px[j], py[j], _axis_turn(ori[rows], ori[j]))
+        fx[rows] = bx[rows] + (1 - w) * ax + w * cx
+        fy[rows] = by[rows] + (1 - w) * ay + w * cy
+        interp[rows] = True
+    return paired.assign(flag_x_um=fx, flag_y_um=fy, flag_interpolated=interp)
+
+
 # --------------------------------------------------------------------------- main
 
 
@@ -522,7 +598,8 @@ def pair_tracks(
         (= red ``track_id``), ``frame``, ``x_um``, ``y_um``, ``green_track_id`` (Int64,
         <NA> where unpaired), ``flag_x_um``, ``flag_y_um`` (NaN where unpaired),
         ``pair_ambiguous`` (bool), ``flag_interpolated`` (bool: bundle interpolated over
-        a detector dropout of at most ``fill_gap_frames``).
+        a detector dropout of at most ``fill_gap_frames``, or carried in the body's frame
+        over an unpaired stretch of at most ``carry_gap_frames``).
     info : dict
         Only with ``return_info``.
     """
@@ -568,15 +645,20 @@ def pair_tracks(
         paired &= ~merged_bundle(
             np.where(paired, green_id, -1), frame, green, ratio=params.merged_intensity_ratio
         )
+    # rows the opt-in filters leave unpaired are not bridged by carry_bundle either
+    held = np.zeros(n, dtype=bool)
     if params.merged_body_ratio > 0:
-        paired &= ~merged_body(red, ratio=params.merged_body_ratio)
+        held |= merged_body(red, ratio=params.merged_body_ratio)
     if params.unpair_ambiguous:
-        paired &= ~amb
+        held |= paired & amb
+    paired &= ~held
     gx = np.where(paired, green["x_um"].to_numpy()[js] if len(green) else np.nan, np.nan)
     gy = np.where(paired, green["y_um"].to_numpy()[js] if len(green) else np.nan, np.nan)
     if params.ambiguity_ratio > 0:
         dist = np.hypot(gx - red["x_um"].to_numpy(), gy - red["y_um"].to_numpy())
-        paired &= ~ambiguous(red, gx, gy, dist, ratio=params.ambiguity_ratio)
+        near = ambiguous(red, gx, gy, dist, ratio=params.ambiguity_ratio)
+        held |= near
+        paired &= ~near
         gx, gy = np.where(paired, gx, np.nan), np.where(paired, gy, np.nan)
     gid_out = pd.array(np.where(paired, green_id, 0), dtype="Int64")
     gid_out[~paired] = pd.NA
@@ -591,11 +673,28 @@ def pair_tracks(
             "flag_y_um": gy,
             "pair_ambiguous": amb & paired,
             "flag_interpolated": np.zeros(n, dtype=bool),
+            "_held": held,
         }
     )
     out = out.sort_values(["cell_id", "frame"], kind="stable").reset_index(drop=True)
+    held = out.pop("_held").to_numpy()
     if params.fill_gap_frames > 0:
         out = fill_bundle_gaps(out, green, max_gap_frames=params.fill_gap_frames)
+    if params.carry_gap_frames > 0:
+        ori = None
+        if "orientation_deg" in red.columns:
+            key = red[["track_id", "frame", "orientation_deg"]].rename(
+                columns={"track_id": "cell_id"}
+            )
+            ori = out[["cell_id", "frame"]].merge(key, on=["cell_id", "frame"], how="left")
+            ori = ori["orientation_deg"].to_numpy(float)
+        out = carry_bundle(
+            out,
+            ori,
+            max_gap_frames=params.carry_gap_frames,
+            agree_um=params.carry_agree_um,
+            held=held,
+        )
     if return_info:
         return out, _info(
             prior, n, out["flag_x_um"].notna().to_numpy(), out["pair_ambiguous"].to_numpy()

@@ -312,6 +312,15 @@ class LinkParams(_Params):
     # through another's end or start (touching cells, one blob) is cut there for the gap
     # closing to decide; 0 disables both
     crossing_distance_um: float = 1.2
+    # merges: a track ending within merge_radius_um of another (two cells seen as one
+    # blob) is joined to the track starting beside that one up to this many frames later
+    # (where they part); 0 disables
+    merge_bridge_frames: int = 40
+    merge_radius_um: float = 2.5
+    # a track ending and one starting dimmer than dim_intensity_fraction x the median
+    # detection (a cell out of focus) may be joined over gaps up to this long
+    dim_gap_frames: int = 15
+    dim_intensity_fraction: float = 0.6
 
     def validate(self) -> None:
         _check(self.max_speed_um_s > 0, "max_speed_um_s", "must be > 0")
@@ -323,6 +332,12 @@ class LinkParams(_Params):
         _check(self.gap_base_um > 0, "gap_base_um", "must be > 0 (µm)")
         _check(self.gap_speed_um_s >= 0, "gap_speed_um_s", "must be >= 0 (µm/s)")
         _check(self.crossing_distance_um >= 0, "crossing_distance_um", "must be >= 0 (0 disables)")
+        _check(self.merge_bridge_frames >= 0, "merge_bridge_frames", "must be >= 0 (0 disables)")
+        _check(self.merge_radius_um > 0, "merge_radius_um", "must be > 0 (µm)")
+        _check(self.dim_gap_frames >= 0, "dim_gap_frames", "must be >= 0")
+        _check(
+            0 <= self.dim_intensity_fraction <= 1, "dim_intensity_fraction", "must be in [0, 1]"
+        )
 
 
 @dataclass(frozen=True)
@@ -359,6 +374,10 @@ class PairParams(_Params):
     merged_intensity_ratio: float = 1.6
     # interpolate a paired bundle over detector dropouts up to this long; 0 disables
     fill_gap_frames: int = 2
+    # carry the bundle over longer unpaired stretches in the body's frame (P turned with
+    # the body axis) when P on both sides agrees within carry_agree_um; 0 disables
+    carry_gap_frames: int = 15
+    carry_agree_um: float = 1.0
     # leave unpaired a body whose area exceeds this x the recording's median body area
     # (two touching or overlapping cells seen as one blob); 0 disables
     merged_body_ratio: float = 0.0
@@ -367,6 +386,8 @@ class PairParams(_Params):
     def validate(self) -> None:
         _check(self.search_radius_um > 0, "search_radius_um", "must be > 0")
         _check(self.fill_gap_frames >= 0, "fill_gap_frames", "must be >= 0 (0 disables)")
+        _check(self.carry_gap_frames >= 0, "carry_gap_frames", "must be >= 0 (0 disables)")
+        _check(self.carry_agree_um > 0, "carry_agree_um", "must be > 0 (µm)")
         _check(self.merged_body_ratio >= 0, "merged_body_ratio", "must be >= 0 (0 disables)")
         _check(
             self.body_length_um > 0 and self.max_bundle_length_um > 0,

@@ -148,8 +148,16 @@ def track_channels(
     drift_um_s: tuple[float, float] | None = None,
     progress: Progress = _silent,
     link: bool = True,
+    worker: Any = None,
+    reopen: dict[str, Any] | None = None,
 ) -> tuple[dict, dict, dict[str, float]]:
-    """Detect and link every channel present, the two channels in parallel threads.
+    """Detect and link every channel present, the two channels in parallel.
+
+    The channels run side by side in threads, or, given a ``worker``
+    (:class:`bacttrack._worker.Worker`) and the :func:`open_input` keywords ``reopen``,
+    the green one in the worker's interpreter (no shared GIL). Either way each channel
+    gets its share of ``params.stack.threads`` and the tables are the same; a worker that
+    fails leaves its channel to this process.
 
     Returns ``(detections, tracks, timings)`` keyed by ``"red"`` / ``"green"``.
     """
@@ -169,6 +177,12 @@ def track_channels(
     # its share of threads (scipy.ndimage and numpy release the GIL in the heavy loops)
     cores = params.stack.threads or os.cpu_count() or 1
     kw["threads"] = max(1, cores // len(jobs))
+    remote = None
+    big = recording.n_frames * int(np.prod(recording.red.shape[1:])) >= OFFLOAD_MIN_PIXEL_FRAMES
+    if worker is not None and reopen is not None and "green" in jobs and big:
+        job = {**kw, "threads": max(1, cores - cores // 2), "detect_params": params.detect_green}
+        if worker.submit("track", reopen, "green", **job):
+            remote = jobs.pop("green")
     with ThreadPoolExecutor(max_workers=min(len(jobs), cores)) as pool:
         futures = {
             ch: pool.submit(
@@ -181,6 +195,13 @@ def track_channels(
             for ch, (stack, dp) in jobs.items()
         }
         results = {ch: f.result() for ch, f in futures.items()}
+    if remote is not None:
+        got = worker.result()
+        if got is None:  # the worker failed: track the channel here
+            stack, dp = remote
+            results["green"] = detect_and_link(stack, detect_params=dp, **{**kw, "threads": cores})
+        else:
+            results["green"] = got[0]
     dets = {ch: r[0] for ch, r in results.items()}
     trks = {ch: r[1] for ch, r in results.items()}
     timings = {f"{stage}_{ch}": t for ch, r in results.items() for stage, t in r[2].items()}
@@ -279,6 +300,8 @@ def analyse(
     drift_source: str | None = None,
     progress: Progress = _silent,
     with_stats: bool = True,
+    worker: Any = None,
+    reopen: dict[str, Any] | None = None,
 ) -> Analysis:
     """Run every stage a recording needs, in memory.
 
@@ -290,6 +313,10 @@ def analyse(
         Parameters of every stage.
     drift : bacttrack.drift.Drift, optional
         Flow drift; None means no drift data (nothing subtracted).
+    worker, reopen : optional
+        A started :class:`bacttrack._worker.Worker` and the :func:`open_input` keywords
+        that reopen ``recording`` there: the green channel is then tracked in the worker
+        (see :func:`track_channels`).
     """
     from .angles import add_angles
     from .drift import Drift
@@ -308,7 +335,14 @@ def analyse(
         )
     fps = recording.fps
     predictive = (drift.vx_um_s, drift.vy_um_s) if params.link.predictive else None
-    _, trks, t_track = track_channels(recording, params, drift_um_s=predictive, progress=progress)
+    _, trks, t_track = track_channels(
+        recording,
+        params,
+        drift_um_s=predictive,
+        progress=progress,
+        worker=worker,
+        reopen=reopen,
+    )
     timer.seconds.update(t_track)
     tracks_red, tracks_green = trks["red"], trks.get("green")
 
@@ -475,44 +509,108 @@ def write_outputs(
     plots: str | bool = "all",
     plot_formats: tuple[str, ...] = ("png",),
     progress: Progress = _silent,
-) -> None:
+    figure_worker: Any = None,
+    defer_figures: bool = False,
+) -> Callable[[], None]:
     """Write frames/runs/tracks/stats/plots/summary into ``out_dir`` (which exists).
 
-    The figures (``plots``: "all", "summary" or "none") are drawn on a thread while the
-    tables are written; a recording without cells gets no figures.
+    The figures (``plots``: "all", "summary" or "none") are drawn while the tables are
+    written: by ``figure_worker`` (a started :class:`bacttrack._worker.Worker`) when given,
+    else on a thread; a recording without cells gets no figures.
+
+    Returns
+    -------
+    wait : callable
+        Waits for the figures and records ``summary["wall_time_s"]["plots"]`` (the seconds
+        the run waited for them: their cost on the critical path) and ``plots_drawing``
+        (the drawing itself, overlapped with the tables and the report). Called before
+        returning unless ``defer_figures``; then the caller calls it (e.g. once the
+        report's gallery is built).
     """
-    from concurrent.futures import ThreadPoolExecutor
-
     plots = {True: "all", False: "none"}.get(plots, plots)  # type: ignore[call-overload]
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        future = None
-        t0 = time.perf_counter()
-        if result.tables and plots != "none" and len(result.frames):
-            from .plots import make_plots
+    draw = bool(result.tables) and plots != "none" and len(result.frames) > 0
+    args = (result.frames, result.runs, result.tables, out_dir / "plots")
+    kw = {
+        "which": plots,
+        "flow_dir": tuple(result.drift.flow_direction()),
+        "formats": tuple(plot_formats),
+    }
+    sent = draw and figure_worker is not None and figure_worker.submit("plots", *args, **kw)
+    future, pool = None, None
+    if draw and not sent:
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="bacttrack-plots")
+        future = pool.submit(_timed_plots, args, kw)
+    write_csv(result.frames, out_dir / "frames.csv")
+    write_csv(result.runs, out_dir / "runs.csv")
+    write_csv(result.tracks_red, out_dir / "tracks_red.csv")
+    if result.tracks_green is not None:
+        write_csv(result.tracks_green, out_dir / "tracks_green.csv")
+    if result.tables:
+        from .stats import write_stats
 
-            future = make_plots(
-                result.frames,
-                result.runs,
-                result.tables,
-                out_dir / "plots",
-                which=plots,
-                flow_dir=result.drift.flow_direction(),
-                formats=plot_formats,
-                executor=pool,
-            )
-        write_csv(result.frames, out_dir / "frames.csv")
-        write_csv(result.runs, out_dir / "runs.csv")
-        write_csv(result.tracks_red, out_dir / "tracks_red.csv")
-        if result.tracks_green is not None:
-            write_csv(result.tracks_green, out_dir / "tracks_green.csv")
-        if result.tables:
-            from .stats import write_stats
+        write_stats(result.tables, out_dir / "stats")
+    done = [not draw]
 
-            write_stats(result.tables, out_dir / "stats")
-        if future is not None:
-            future.result()
-            summary["wall_time_s"]["plots"] = time.perf_counter() - t0
+    def wait() -> None:
+        if done[0]:
+            return
+        done[0] = True
+        t_wait = time.perf_counter()
+        got = figure_worker.result() if sent else None
+        if sent and got is None:  # the worker failed: draw here
+            got = _timed_plots(args, kw)
+        elif not sent:
+            got = future.result()
+            pool.shutdown()
+        summary["wall_time_s"]["plots"] = time.perf_counter() - t_wait
+        summary["wall_time_s"]["plots_drawing"] = got[1]
+
+    if not defer_figures:
+        wait()
     write_json(summary, out_dir / "summary.json")
+    return wait
+
+
+def _timed_plots(args: tuple, kw: dict[str, Any]) -> tuple[list, float]:
+    from .plots import make_plots
+
+    t0 = time.perf_counter()
+    return make_plots(*args, **kw), time.perf_counter() - t0
+
+
+#: Cores from which a run starts its worker interpreter. Its imports (pandas, scipy,
+#: trackpy, matplotlib: ~2 s of CPU, measured on the 2-core development machine) compete
+#: with detection for the cores; from 4 cores on they run on cores detection leaves idle.
+WORKER_MIN_CORES = 4
+#: Pixel-frames per channel from which the green channel is tracked in the worker: its
+#: detection then takes several seconds, far more than the worker's ~1 s start.
+OFFLOAD_MIN_PIXEL_FRAMES = 100_000_000
+
+
+def start_worker(plots: str, threads: int | None) -> Any:
+    """A started :class:`bacttrack._worker.Worker` when this run has at least
+    :data:`WORKER_MIN_CORES` cores (``threads``; None: every core), else None;
+    ``BACTTRACK_WORKER=0`` turns it off.
+
+    It tracks the green channel of a large recording (:data:`OFFLOAD_MIN_PIXEL_FRAMES`)
+    beside the parent's red, and draws the figures (unless ``plots`` is "none") beside
+    the table writes."""
+    n = threads if threads is not None else (os.cpu_count() or 1)
+    if n < WORKER_MIN_CORES or os.environ.get("BACTTRACK_WORKER", "1") == "0":
+        return None
+    from ._worker import Worker
+
+    worker = Worker()
+    return worker if worker.alive else None
+
+
+@contextlib.contextmanager
+def _closing(worker: Any):
+    try:
+        yield worker
+    finally:
+        if worker is not None:
+            worker.close()
 
 
 def run_inputs(
@@ -570,9 +668,13 @@ def run_recording(
         raise InputError(f"plots must be 'all', 'summary' or 'none', got {plots!r}")
     t_start = time.perf_counter()
     reads = [*run_inputs(path, red=red, green=green, drift_source=drift_source), *inputs]
-    with output_dir(out_dir, inputs=reads, command="run") as tmp:
-        later = ("matplotlib.figure", "matplotlib.backends.backend_agg") if which != "none" else ()
-        prefetch_imports(("trackpy", *later))
+    with (
+        output_dir(out_dir, inputs=reads, command="run") as tmp,
+        _closing(start_worker(which, params.stack.threads)) as worker,
+    ):
+        # the worker imports what it needs itself; without one, prefetch matplotlib here
+        mpl = ("matplotlib.figure", "matplotlib.backends.backend_agg")
+        prefetch_imports(("trackpy", *(mpl if which != "none" and worker is None else ())))
         timer = Timer()
         recording = timer("open", open_input, path, red=red, green=green, params=params.stack)
         for note in recording.notices:
@@ -583,8 +685,17 @@ def run_recording(
             desc = None
         else:
             desc = str(drift_source) if drift_source is not None else "given"
+        stack_params = params.stack
+        if getattr(recording, "split_shift_px", None) is not None:  # measured once, here
+            stack_params = stack_params.replace(split_shift_px=tuple(recording.split_shift_px))
         result = analyse(
-            recording, params=params, drift=drift, drift_source=desc, progress=progress
+            recording,
+            params=params,
+            drift=drift,
+            drift_source=desc,
+            progress=progress,
+            worker=worker,
+            reopen={"path": path, "red": red, "green": green, "params": stack_params},
         )
         if not len(result.frames):
             warn(f"{path or red}: no cells found: empty tables written, no plots")
@@ -598,13 +709,23 @@ def run_recording(
             "wall_time_s": {**timer.seconds, **result.timings},
         }
         progress(f"writing outputs to {out_dir}")
-        write_outputs(result, tmp, summary=summary, plots=which, plot_formats=plot_formats)
+        wait = write_outputs(
+            result,
+            tmp,
+            summary=summary,
+            plots=which,
+            plot_formats=plot_formats,
+            figure_worker=worker,
+            defer_figures=report,
+        )
         if report:
             from .report import write_report
 
             t0 = time.perf_counter()
-            write_report(tmp, stack=recording, staged=True)
-            summary["wall_time_s"]["report"] = time.perf_counter() - t0
+            write_report(tmp, stack=recording, staged=True, figures_ready=wait)
+            waited = summary["wall_time_s"].get("plots", 0.0)
+            summary["wall_time_s"]["report"] = time.perf_counter() - t0 - waited
+        wait()
         summary["wall_time_s"]["total"] = time.perf_counter() - t_start
         write_json(summary, tmp / "summary.json")
     return summary

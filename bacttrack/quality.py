@@ -23,8 +23,10 @@ Chosen from the validation suite's 16 conditions (:mod:`bacttrack.synth.conditio
   (most from cells drifting out of focus or touching) -> ``MAX_FRAGMENTS_PER_1000`` = 20;
 - ambiguous pairings: 0-2 % of the paired frames (strict), 6-6.5 % crowded ->
   ``MAX_AMBIGUOUS_FRACTION`` = 0.08;
-- interpolated bundles: <= 1.2 % (strict, also at peak SNR 1.5), 2.8 % crowded ->
-  ``MAX_INTERPOLATED_FRACTION`` = 0.05.
+- interpolated bundles (dropouts bridged, and unpaired stretches carried in the body's
+  frame, :func:`bacttrack.pair.carry_bundle`; suite at 512² px x 200 frames, seed 0):
+  1-4 % in the sparse-to-ordinary strict conditions, 5 % with touching cells, 7 % at 60
+  and 11 % at 120 cells per 512² -> ``MAX_INTERPOLATED_FRACTION`` = 0.12.
 
 Re-derive them when the suite's scenes or the detector change.
 """
@@ -45,7 +47,7 @@ MAX_MEDIAN_P_UM = 3.8
 MAX_P95_UM = 4.8
 MAX_FRAGMENTS_PER_1000 = 20.0
 MAX_AMBIGUOUS_FRACTION = 0.08
-MAX_INTERPOLATED_FRACTION = 0.05
+MAX_INTERPOLATED_FRACTION = 0.12
 # an end this close to the field's edge is a cell leaving the field, not a lost track
 BORDER_UM = 2.0
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -219,7 +221,7 @@ def _warnings(f: dict[str, Any]) -> list[str]:
     ):
         out.append(
             f"quality: {f['interpolated_fraction']:.0%} of bundle positions are interpolated "
-            f"over dropouts (validated <= {MAX_INTERPOLATED_FRACTION:.0%}): the green signal "
-            "is weak"
+            f"or carried over gaps (validated <= {MAX_INTERPOLATED_FRACTION:.0%}): the green "
+            "signal is weak or bundles merge; check the green detection"
         )
     return out

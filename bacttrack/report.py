@@ -19,7 +19,7 @@ import html
 import io
 import json
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -129,7 +129,7 @@ class _Cell:
     """One gallery entry (positions in pixels of the recording)."""
 
     cell_id: Any
-    rows: pd.DataFrame  # this cell's frames.csv rows, sorted by frame
+    rows: dict[str, np.ndarray]  # this cell's frames.csv columns, sorted by frame
     shown: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # frames of crops
     crops: list = field(default_factory=list)  # (red, green) raw crops, one per shown frame
     origin: list = field(default_factory=list)  # (row0, col0) of each crop
@@ -140,10 +140,19 @@ def _gallery_cells(frames: pd.DataFrame, max_cells: int) -> tuple[list[_Cell], i
     if len(frames) == 0 or "cell_id" not in frames.columns:
         return [], 0
     f = frames.sort_values(["cell_id", "frame"], kind="stable")
-    sizes = f.groupby("cell_id", sort=True).size()
-    order = sorted(sizes.index, key=lambda c: (-int(sizes[c]), c))
-    groups = dict(tuple(f.groupby("cell_id", sort=False)))
-    cells = [_Cell(c, groups[c].reset_index(drop=True)) for c in order[:max_cells]]
+    # every column converted once, then sliced per cell (per-cell frames cost ~4 ms each)
+    cols = {c: _num_col(f, c) for c in _GALLERY_NUMERIC}
+    cols["frame"] = f["frame"].to_numpy(dtype=np.int64)
+    cols["mode"] = _str_col(f, "mode")
+    ids = f["cell_id"].to_numpy()
+    starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]]) if len(ids) else np.zeros(0, int)
+    ends = np.r_[starts[1:], len(ids)]
+    sizes = ends - starts
+    order = sorted(range(len(starts)), key=lambda i: (-int(sizes[i]), ids[starts[i]]))
+    cells = [
+        _Cell(ids[starts[i]], {k: v[starts[i] : ends[i]] for k, v in cols.items()})
+        for i in order[:max_cells]
+    ]
     return cells, len(order)
 
 
@@ -192,10 +201,10 @@ def read_crops(recording: Any, cells: list[_Cell], *, pixel_size_um: float, size
 
     needed: dict[int, list[tuple[_Cell, int]]] = {}
     for cell in cells:
-        by_frame = cell.rows.set_index("frame")
-        for t in cell.shown:
-            x = float(by_frame.at[int(t), "x_um"]) / pixel_size_um
-            y = float(by_frame.at[int(t), "y_um"]) / pixel_size_um
+        at = np.searchsorted(cell.rows["frame"], cell.shown)
+        for t, i in zip(cell.shown, at, strict=True):
+            x = float(cell.rows["x_um"][i]) / pixel_size_um
+            y = float(cell.rows["y_um"][i]) / pixel_size_um
             row0 = int(round(y)) - size_px // 2 if np.isfinite(y) else 0
             col0 = int(round(x)) - size_px // 2 if np.isfinite(x) else 0
             cell.origin.append((row0, col0))
@@ -248,23 +257,30 @@ def _num(v: Any, fmt: str = ".4g") -> str:
     return str(int(f)) if f.is_integer() and abs(f) < 1e15 else format(f, fmt)
 
 
-def _col(rows: pd.DataFrame, name: str) -> np.ndarray:
+_GALLERY_NUMERIC = ("x_um", "y_um", "flag_x_um", "flag_y_um", "vx_um_s", "vy_um_s", "speed_um_s")
+
+
+def _num_col(rows: pd.DataFrame, name: str) -> np.ndarray:
     if name not in rows.columns:
         return np.full(len(rows), np.nan)
     return pd.to_numeric(rows[name], errors="coerce").to_numpy(dtype=float, na_value=np.nan)
 
 
+def _str_col(rows: pd.DataFrame, name: str) -> np.ndarray:
+    if name not in rows.columns:
+        return np.full(len(rows), "unknown", dtype=object)
+    return rows[name].astype(object).fillna("unknown").astype(str).to_numpy()
+
+
 def _strip_svg(cell: _Cell, *, pixel_size_um: float, size_px: int, gap_px: int, width: int):
     """Marks over the strip: mode-coloured border, body ring, bundle dot, P arrow, the
     direction of motion (cyan: push has P along it, pull against it), frame and mode."""
-    at = np.searchsorted(cell.rows["frame"].to_numpy(), cell.shown)
-    xy = {
-        c: _col(cell.rows, c)[at] / pixel_size_um + 0.5
-        for c in ("x_um", "y_um", "flag_x_um", "flag_y_um")
-    }
-    vx, vy = _col(cell.rows, "vx_um_s")[at], _col(cell.rows, "vy_um_s")[at]
+    at = np.searchsorted(cell.rows["frame"], cell.shown)
+    xy = {c: cell.rows[c][at] / pixel_size_um + 0.5 for c in ("x_um", "y_um", "flag_x_um")}
+    xy["flag_y_um"] = cell.rows["flag_y_um"][at] / pixel_size_um + 0.5
+    vx, vy = cell.rows["vx_um_s"][at], cell.rows["vy_um_s"][at]
     v_len = size_px * 0.22 / np.where(np.hypot(vx, vy) > 0, np.hypot(vx, vy), np.nan)
-    modes = _col_str(cell.rows, "mode")[at]
+    modes = cell.rows["mode"][at]
     parts = []
     for j, t in enumerate(cell.shown):
         row0, col0 = cell.origin[j]
@@ -302,17 +318,11 @@ def _strip_svg(cell: _Cell, *, pixel_size_um: float, size_px: int, gap_px: int, 
     )
 
 
-def _col_str(rows: pd.DataFrame, name: str) -> np.ndarray:
-    if name not in rows.columns:
-        return np.full(len(rows), "unknown", dtype=object)
-    return rows[name].astype(object).fillna("unknown").astype(str).to_numpy()
-
-
 def _timeline_svg(cell: _Cell, n_frames: int) -> str:
     """The cell's mode per tracked frame over the whole recording, one run of equal mode
     per rectangle; ticks at the frames shown as crops."""
-    frame = cell.rows["frame"].to_numpy(dtype=np.int64)
-    mode = _col_str(cell.rows, "mode")
+    frame = cell.rows["frame"]
+    mode = cell.rows["mode"]
     n = max(int(n_frames), int(frame.max()) + 1 if len(frame) else 1)
     rects = []
     if len(frame):
@@ -339,20 +349,20 @@ def _cell_html(cell: _Cell, mine: list, strip: str, n_frames: int, fps: float) -
     """One gallery entry; ``mine``: the cell's runs as (mode, start_frame, end_frame)."""
     rows = cell.rows
     cid = _esc(str(cell.cell_id))
-    speed = _col(rows, "speed_um_s")
+    speed = rows["speed_um_s"]
     mean_speed = float(np.nanmean(speed)) if np.isfinite(speed).any() else None
     run_txt = ", ".join(
         f'<span class="chip" style="border-color:{MODE_COLORS.get(m, "#999")}">'
         f"{_esc(m)} {a}–{b}</span>"
         for m, a, b in sorted(mine, key=lambda r: r[1])
     )
-    modes = sorted(set(_col_str(rows, "mode")))
-    f0, f1 = int(rows["frame"].min()), int(rows["frame"].max())
+    modes = sorted(set(rows["mode"]))
+    f0, f1, n_rows = int(rows["frame"][0]), int(rows["frame"][-1]), len(rows["frame"])
     speed_txt = f"{mean_speed:.1f} µm/s" if mean_speed is not None else "n/a"
     return (
         f'<div class="cell" id="cell-{cid}" data-modes="{_esc(" ".join(modes))}">'
-        f'<div class="head"><b>cell {cid}</b> · {len(rows)} frames ({f0}–{f1}, '
-        f"{len(rows) / fps:.2f} s) · {len(mine)} run{'s' if len(mine) != 1 else ''} · "
+        f'<div class="head"><b>cell {cid}</b> · {n_rows} frames ({f0}–{f1}, '
+        f"{n_rows / fps:.2f} s) · {len(mine)} run{'s' if len(mine) != 1 else ''} · "
         f"mean speed {speed_txt}</div>"
         f'<div class="runs">{run_txt or "no runs"}</div>'
         f"{strip}{_timeline_svg(cell, n_frames)}</div>"
@@ -381,9 +391,7 @@ def _gallery_html(
             run_list.setdefault(r[0], []).append((str(r[1]), int(r[2]), int(r[3])))
     spans = {c: [(a, b) for _, a, b in v] for c, v in run_list.items()}
     for cell in cells:
-        cell.shown = pick_frames(
-            cell.rows["frame"].to_numpy(), spans.get(cell.cell_id, []), CROPS_PER_CELL
-        )
+        cell.shown = pick_frames(cell.rows["frame"], spans.get(cell.cell_id, []), CROPS_PER_CELL)
     limits = None
     if recording is not None:
         limits = read_crops(recording, cells, pixel_size_um=pix, size_px=size)
@@ -623,7 +631,12 @@ def _summary_html(summary: dict) -> str:
 
 
 def write_report(
-    run_dir: str | os.PathLike, *, stack: Any = None, max_cells: int = 200, staged: bool = False
+    run_dir: str | os.PathLike,
+    *,
+    stack: Any = None,
+    max_cells: int = 200,
+    staged: bool = False,
+    figures_ready: Callable[[], Any] | None = None,
 ) -> Path:
     """Write ``run_dir/report.html``: summary, quality warnings, figures, runs, cell gallery.
 
@@ -642,6 +655,9 @@ def write_report(
     staged : bool
         ``run_dir`` is a folder still being built (``bacttrack run``'s staging): write the
         page plainly; the folder's own commit checks and marks it.
+    figures_ready : callable, optional
+        Called (and waited for) after the gallery is built and before ``plots/`` is read:
+        ``bacttrack run`` draws its figures meanwhile, in another process.
 
     Returns
     -------
@@ -669,6 +685,8 @@ def write_report(
     finally:
         if owned:
             recording.close()
+    if figures_ready is not None:
+        figures_ready()
     name = Path(str(summary.get("input") or run_dir.name)).name
     version = summary.get("bacttrack_version", "?")
     params = json.dumps(summary.get("parameters") or {}, indent=1)

@@ -257,3 +257,93 @@ def test_merged_blob_does_not_swap_identity():
     assert cells.groupby("track_id").truth.nunique().max() == 1
     # each cell is one track on both sides of the blob
     assert cells.groupby("truth").track_id.nunique().max() == 1
+
+
+# ------------------------------------------------------- defocus gaps, merged blobs
+
+
+def test_cell_lost_out_of_focus_is_joined_over_a_long_gap():
+    """A cell swimming at 20 µm/s fades out of focus (0.3 x the brightness), is missed for
+    12 frames and comes back dim: one track. Bright cells elsewhere set the median."""
+    rng = np.random.default_rng(21)
+    lost = range(40, 52)
+    frames = [f for f in range(100) if f not in lost]
+    d = _path((0.0, 0.0), (20.0, 0.0), frames, truth=0, rng=rng, intensity=1500.0)
+    others = [_path((5.0 * k, 20.0), (0.0, 15.0), range(100), truth=k, rng=rng) for k in (1, 2, 3)]
+    d = pd.concat([d, *others])
+    trk = link_channel(d, params=LinkParams(), fps=FPS)
+    assert trk.track_id.nunique() == 4 and _pure(trk)
+    # the step that does it: without the dim gap the cell is two tracks
+    short = link_channel(d, params=LinkParams(dim_gap_frames=0), fps=FPS)
+    assert short[short.truth == 0].track_id.nunique() == 2
+
+
+def test_bright_cell_gap_is_not_joined_as_a_defocus_gap():
+    """The long gap is for dim (defocused) ends only: a bright cell missed for 12 frames
+    (it left, or another cell came in) is not joined."""
+    rng = np.random.default_rng(22)
+    frames = [f for f in range(100) if not 40 <= f < 52]
+    d = _path((0.0, 0.0), (20.0, 0.0), frames, truth=0, rng=rng)
+    trk = link_channel(d, params=LinkParams(), fps=FPS)
+    assert trk.track_id.nunique() == 2
+
+
+def _touching_pair(rng, *, blob_below_um=1.5, intensities=(4000.0, 8000.0), speed=25.0):
+    """Two cells crossing at 38° meet near frame 50 and, while their centres are closer
+    than ``blob_below_um``, are detected as one blob at their midpoint (summed intensity
+    and area): one track carries it, the other cell's track ends and resumes after."""
+    half = np.radians(19.0)
+    f = np.arange(100)
+    t0 = 50 / FPS
+    v0 = speed * np.array([np.cos(half), np.sin(half)])
+    v1 = speed * np.array([np.cos(half), -np.sin(half)])
+    a = _path(-v0 * t0, v0, f, truth=0, rng=rng, intensity=intensities[0], jitter=0.02)
+    b = _path(-v1 * t0, v1, f, truth=1, rng=rng, intensity=intensities[1], jitter=0.02)
+    sep = np.hypot(a.x_um.to_numpy() - b.x_um.to_numpy(), a.y_um.to_numpy() - b.y_um.to_numpy())
+    touch = sep < blob_below_um
+    blob = a[touch].copy()
+    for col in ("x_um", "y_um", "x_px", "y_px"):
+        blob[col] = 0.5 * (a[col][touch].to_numpy() + b[col][touch].to_numpy())
+    blob["intensity"] = a.intensity[touch].to_numpy() + b.intensity[touch].to_numpy()
+    blob["area_px"] = 2 * a.area_px[touch].to_numpy()
+    blob["orientation_deg"] = 0.0
+    blob["truth"] = -1
+    return pd.concat([a[~touch], b[~touch], blob]), int(touch.sum())
+
+
+def test_cells_merged_into_one_blob_keep_their_tracks():
+    """Two cells seen as one blob for ~12 frames (longer than any gap closing): each cell
+    is one track on both sides of the blob, and no track changes cell."""
+    rng = np.random.default_rng(23)
+    d, n_blob = _touching_pair(rng)
+    assert n_blob > LinkParams().gap_close_frames + 1  # the trap is real
+    trk = link_channel(d, params=LinkParams(), fps=FPS)
+    cells = trk[trk.truth >= 0]
+    assert cells.groupby("track_id").truth.nunique().max() == 1
+    assert cells.groupby("truth").track_id.nunique().max() == 1
+    plain = link_channel(d, params=LinkParams(merge_bridge_frames=0), fps=FPS)
+    assert plain[plain.truth >= 0].groupby("truth").track_id.nunique().max() == 2
+
+
+@pytest.mark.parametrize("seed", [24, 25, 26])
+def test_merge_bridge_leaves_each_cell_on_its_own_side(seed):
+    """The same crossing with the brighter cell on the other track: the cell leaving the
+    blob on the carrier's track is told apart by motion and brightness, whichever track
+    the frame-to-frame linker gave the blob."""
+    rng = np.random.default_rng(seed)
+    d, _ = _touching_pair(rng, intensities=(8000.0, 4000.0))
+    trk = link_channel(d, params=LinkParams(), fps=FPS)
+    cells = trk[trk.truth >= 0]
+    assert cells.groupby("track_id").truth.nunique().max() == 1
+    assert cells.groupby("truth").track_id.nunique().max() == 1
+
+
+def test_unrelated_start_beside_a_track_is_not_bridged():
+    """A cell's track ends beside a passing track and 20 frames later a cell 4 x brighter,
+    swimming the other way, starts beside it: not the same cell, not joined."""
+    rng = np.random.default_rng(27)
+    m = _path((0.0, 0.0), (20.0, 0.0), range(100), truth=0, rng=rng)
+    a = _path((-0.4, 1.2), (20.0, 0.0), range(0, 40), truth=1, rng=rng)
+    b = _path((24.4, -1.2), (-20.0, 0.0), range(60, 100), truth=2, rng=rng, intensity=20000.0)
+    trk = link_channel(pd.concat([m, a, b]), params=LinkParams(), fps=FPS)
+    assert _pure(trk) and trk.track_id.nunique() == 3

@@ -114,7 +114,7 @@ def test_missing_own_bundle_is_unpaired_not_neighbour():
     cells, truth = crossing(rng)
     red, green = tables(cells)
     lost = green.track_id.eq(11) & green.frame.between(55, 66)
-    paired = pair_tracks(red, green[~lost], params=PARAMS)
+    paired = pair_tracks(red, green[~lost], params=PARAMS.replace(carry_gap_frames=0))
     cell0 = paired[paired.cell_id == 0].set_index("frame")
     assert cell0.loc[55:66, "green_track_id"].isna().all()
     assert cell0.loc[55:66, "flag_x_um"].isna().all()
@@ -321,7 +321,8 @@ def test_bundle_dropout_is_interpolated_not_a_reassigned_frame():
     red, green = tables([(0, 5, frame, body, bundle)])
     red = with_axis(red, [(0, 5, frame, body, bundle)], rng)
     gone = green.frame.isin([20, 21]) | green.frame.between(50, 53)
-    out = pair_tracks(red, green[~gone], params=PARAMS).set_index("frame")
+    out = pair_tracks(red, green[~gone], params=PARAMS.replace(carry_gap_frames=0))
+    out = out.set_index("frame")
     filled = out.loc[[20, 21]]
     assert filled["flag_interpolated"].all() and (filled["green_track_id"] == 5).all()
     # the interpolated bundle lies on the true one (noise 0.1 µm per axis)
@@ -329,7 +330,8 @@ def test_bundle_dropout_is_interpolated_not_a_reassigned_frame():
     assert (err < 0.3).all()
     assert out.loc[50:53, "flag_x_um"].isna().all()
     assert not out.drop(index=[20, 21])["flag_interpolated"].any()
-    off = pair_tracks(red, green[~gone], params=PARAMS.replace(fill_gap_frames=0))
+    off = PARAMS.replace(fill_gap_frames=0, carry_gap_frames=0)
+    off = pair_tracks(red, green[~gone], params=off)
     assert off.set_index("frame").loc[[20, 21], "flag_x_um"].isna().all()
 
 
@@ -351,3 +353,62 @@ def test_merged_body_left_unpaired_when_asked():
     assert s0.drop(index=range(10, 20))["flag_x_um"].notna().all()
     plain = pair_tracks(red, green, params=PARAMS)
     assert plain["flag_x_um"].notna().all()
+
+
+# --------------------------------------------------------------------------- carry
+
+
+def turning_cell(n_frames=120, *, rate_deg_s=300.0, p_len_um=2.9, seed=31):
+    """A push swimmer turning at ``rate_deg_s``: body, bundle (P fixed in the body frame)."""
+    rng = np.random.default_rng(seed)
+    frame = np.arange(n_frames)
+    ang = np.radians(rate_deg_s * frame / FPS)
+    u = np.column_stack([np.cos(ang), np.sin(ang)])
+    body = np.cumsum(20.0 / FPS * u, axis=0) + rng.normal(0, 0.03, (n_frames, 2))
+    bundle = body - p_len_um * u + rng.normal(0, 0.05, (n_frames, 2))
+    red, green = tables([(0, 5, frame, body, bundle)])
+    red["orientation_deg"] = (
+        np.degrees(ang) + rng.normal(0, 2.0, n_frames) + 180.0 * (frame % 2)
+    )  # an axis angle: mod 180 degrees, so flip every other frame
+    return red, green, bundle
+
+
+def test_unpaired_stretch_is_carried_with_the_turning_body():
+    """A 12-frame loss while the cell turns 36 degrees: the bundle follows the body axis."""
+    red, green, bundle = turning_cell()
+    gone = green.frame.between(50, 61)
+    out = pair_tracks(red, green[~gone], params=PARAMS).set_index("frame")
+    gap = out.loc[50:61]
+    assert gap["flag_interpolated"].all() and gap["green_track_id"].isna().all()
+    err = np.hypot(gap.flag_x_um - bundle[50:62, 0], gap.flag_y_um - bundle[50:62, 1])
+    # turned P: the noise of the anchors' and the row's axis (2 degrees = 0.1 µm at
+    # 2.9 µm) and positions (0.03-0.05 µm), about 0.2 µm; P unturned would disagree by
+    # 1.9 µm across the gap (> carry_agree_um)
+    assert np.median(err) < 0.25 and err.max() < 0.45
+    flat = pair_tracks(red, green[~gone], params=PARAMS.replace(carry_gap_frames=0))
+    assert flat.set_index("frame").loc[50:61, "flag_x_um"].isna().all()
+
+
+def test_carry_stops_at_long_gaps_track_ends_and_changed_p():
+    red, green, bundle = turning_cell()
+    # too long a gap (30 > 15 frames), and the first and last 10 frames: nothing made up
+    gone = green.frame.between(40, 69) | (green.frame < 10) | (green.frame >= 110)
+    out = pair_tracks(red, green[~gone], params=PARAMS).set_index("frame")
+    assert out.loc[40:69, "flag_x_um"].isna().all()
+    assert out.loc[:9, "flag_x_um"].isna().all() and out.loc[110:, "flag_x_um"].isna().all()
+    # a bundle that wraps onto the body inside the gap: P before and after disagree
+    red, green, _ = turning_cell()
+    late = green.frame >= 70
+    body = red.set_index("frame").loc[green.frame[late], ["x_um", "y_um"]].to_numpy()
+    green.loc[late, ["x_um", "y_um"]] = body + 0.45  # wrapped from frame 70 on
+    gone = green.frame.between(55, 69)
+    out = pair_tracks(red, green[~gone], params=PARAMS).set_index("frame")
+    assert out.loc[55:69, "flag_x_um"].isna().all()
+    assert out.loc[50:54, "flag_x_um"].notna().all() and out.loc[70:, "flag_x_um"].notna().all()
+
+
+def test_carry_parameters_are_validated():
+    with pytest.raises(ValueError, match="carry_gap_frames"):
+        PairParams(carry_gap_frames=-1)
+    with pytest.raises(ValueError, match="carry_agree_um"):
+        PairParams(carry_agree_um=0.0)

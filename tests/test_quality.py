@@ -92,11 +92,13 @@ def test_many_fragments_warn():
 def test_ambiguous_and_interpolated_shares():
     f = frames_table()
     f.loc[f.index[:200], "pair_ambiguous"] = True  # 10 % of the paired frames
-    f.loc[f.index[:120], "flag_interpolated"] = True
+    f.loc[f.index[:300], "flag_interpolated"] = True  # 15 %: above the suite's 11 %
     figs, warns = quality_check(f, field_um=FIELD_UM, last_frame=199)
     assert figs["ambiguous_fraction"] == pytest.approx(0.1)
-    assert figs["interpolated_fraction"] == pytest.approx(0.06)
-    assert len(warns) == 2
+    assert figs["interpolated_fraction"] == pytest.approx(0.15)
+    assert len(warns) == 2 and any("interpolated" in w for w in warns)
+    f.loc[f.index[:300], "flag_interpolated"] = f.index[:300] < f.index[120]  # 6 %: normal
+    assert not any("interpolated" in w for w in quality_check(f, field_um=FIELD_UM)[1])
 
 
 def test_pairing_info_passed_through_and_empty_table():

@@ -1,0 +1,213 @@
+"""A second interpreter that works beside ``bacttrack run``: one channel, then the figures.
+
+``bacttrack run`` on two or more cores starts :class:`Worker` when it enters its output
+folder: a fresh ``python -m bacttrack._worker`` imports the detection and linking code
+(trackpy with it), then matplotlib, while the parent opens the recording. It then takes
+jobs one at a time, each pickled over its stdin and answered on its stdout:
+
+- ``"track"``: open the recording itself and detect and link one channel
+  (:func:`bacttrack.pipeline.detect_and_link`), while the parent does the other: the two
+  channels run in parallel without sharing one interpreter's lock (the GIL) or trackpy's
+  module state. The same functions on the same pixels give the same tables.
+- ``"plots"``: draw the figures (:func:`bacttrack.plots.make_plots`) into the (staging)
+  folder while the parent writes the tables and the report's gallery.
+
+A plain subprocess rather than :mod:`multiprocessing`: ``spawn`` and ``forkserver`` re-run
+the parent's ``__main__`` in the child, which breaks a user's script without an
+``if __name__ == "__main__"`` guard, and ``fork`` copies a process with live threads. The
+child reads only its stdin and the recording, and writes only the figures and its answers;
+when the parent dies its stdin closes and it exits. Any failure to start, to compute or to
+answer makes the caller do the job itself (:meth:`Worker.result` returns None).
+"""
+
+from __future__ import annotations
+
+import pickle
+import subprocess
+import sys
+import threading
+import time
+from typing import Any
+
+__all__ = ["Worker"]
+
+#: seconds a finished parent waits for the worker to exit before killing it
+EXIT_WAIT_S = 2.0
+
+
+class Worker:
+    """One worker interpreter; :meth:`submit` a job, then :meth:`result`, then the next."""
+
+    def __init__(self) -> None:
+        self._proc: subprocess.Popen | None = None
+        self._sender: threading.Thread | None = None
+        self._send_error: BaseException | None = None
+        self._used = False
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "bacttrack._worker"],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.DEVNULL,
+            )
+        except OSError:
+            self._proc = None
+
+    @property
+    def alive(self) -> bool:
+        """Started and not exited."""
+        return self._proc is not None and self._proc.poll() is None
+
+    def submit(self, kind: str, *args: Any, **kwargs: Any) -> bool:
+        """Send a job without waiting for it; False when the worker is gone or busy."""
+        if not self.alive or self._sender is not None:
+            return False
+        payload = pickle.dumps((kind, args, kwargs), protocol=pickle.HIGHEST_PROTOCOL)
+        self._send_error = None
+
+        def send() -> None:  # a pipe holds 64 KiB: the child may still be importing
+            try:
+                self._proc.stdin.write(payload)
+                self._proc.stdin.flush()
+            except BaseException as exc:  # the child died: result() says so
+                self._send_error = exc
+
+        self._used = True
+        self._sender = threading.Thread(target=send, name="bacttrack-worker", daemon=True)
+        self._sender.start()
+        return True
+
+    def result(self) -> tuple[Any, float] | None:
+        """(the job's return value, the child's seconds on it), or None on any failure.
+
+        After a failure the worker is closed (later submits return False)."""
+        if self._proc is None or self._sender is None:
+            return None
+        try:
+            answer = pickle.load(self._proc.stdout)
+        except Exception:
+            answer = None
+        self._sender.join()
+        self._sender = None
+        ok = (
+            self._send_error is None
+            and isinstance(answer, tuple)
+            and len(answer) == 3
+            and answer[0] == "ok"
+        )
+        if not ok:
+            self.close()
+            return None
+        return answer[1], answer[2]
+
+    def close(self) -> None:
+        """End the worker (a job in progress is abandoned)."""
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        if not self._used or self._sender is not None:  # nothing to finish: stop it now
+            proc.kill()
+        for stream in (proc.stdin, proc.stdout):
+            try:
+                stream.close()
+            except Exception:
+                pass
+        try:
+            proc.wait(timeout=EXIT_WAIT_S)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+# --------------------------------------------------------------------------- the child
+
+
+def track(
+    open_kw: dict[str, Any],
+    channel: str,
+    *,
+    pixel_size_um: float,
+    fps: float,
+    **kw: Any,
+) -> tuple:
+    """Open the recording (``pipeline.open_input(**open_kw)``) and detect and link one
+    channel with the parent's calibration: ``pipeline.detect_and_link``'s result."""
+    from .pipeline import detect_and_link, open_input
+
+    rec = open_input(**open_kw)
+    try:
+        stack = rec.green if channel == "green" else rec.red
+        return detect_and_link(stack, pixel_size_um=pixel_size_um, fps=fps, **kw)
+    finally:
+        rec.close()
+
+
+def _plots(*args: Any, **kwargs: Any) -> list:
+    from .plots import make_plots
+
+    return make_plots(*args, **kwargs)
+
+
+JOBS = {"track": track, "plots": _plots}
+
+
+def _warm_figures() -> None:
+    """Import matplotlib and draw one small figure: fonts and caches load now."""
+    import io
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from . import plots  # noqa: F401
+
+    fig = Figure(figsize=(1, 1), dpi=50)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ax.plot([0, 1], [0, 1])
+    ax.set_xlabel("x")
+    fig.savefig(io.BytesIO(), format="png")
+
+
+def _warm() -> threading.Thread:
+    """Import the tracking code now, the figures' on a thread (needed later)."""
+    from . import detect, link, pipeline  # noqa: F401
+
+    def figures() -> None:
+        try:
+            _warm_figures()
+        except Exception:
+            pass  # a plots job reports it
+
+    thread = threading.Thread(target=figures, daemon=True)
+    thread.start()
+    return thread
+
+
+def main() -> int:
+    """The worker: warm up, then answer pickled jobs from stdin until it closes."""
+    try:
+        warming = _warm()
+    except Exception:
+        warming = None  # the jobs will fail and say so
+    stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
+    while True:
+        try:
+            kind, args, kwargs = pickle.load(stdin)
+        except EOFError:
+            return 0
+        except Exception:
+            return 1
+        try:
+            if kind == "plots" and warming is not None:
+                warming.join()  # matplotlib's import is not thread-safe with our own
+            t0 = time.perf_counter()
+            value = JOBS[kind](*args, **kwargs)
+            answer: tuple = ("ok", value, time.perf_counter() - t0)
+        except BaseException as exc:  # reported to the parent, which does the job itself
+            answer = ("error", repr(exc), 0.0)
+        pickle.dump(answer, stdout, protocol=pickle.HIGHEST_PROTOCOL)
+        stdout.flush()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,445 @@
+"""Gap closing and merge bridging of linked tracks (the steps after trackpy's linking).
+
+``close_gaps_lap``: a linear assignment between track ends and later track starts (see
+:mod:`bacttrack.link`). ``bridge_merges``: a cell that touches another one is seen with it
+as one blob, so its own track ends there and a new one starts where the two part; the end
+and the start are joined across the blob (see its docstring). The line fits and appearance
+summaries here are shared with the crossing resolution in :mod:`bacttrack.link`.
+"""
+
+from __future__ import annotations
+
+import heapq
+
+import numpy as np
+import pandas as pd
+
+from .params import LinkParams
+
+__all__ = ["bridge_merges", "close_gaps_lap"]
+
+# motion residual scale of the encounter test (µm): localisation and swimming jitter
+ENCOUNTER_SIGMA_UM = 0.2
+
+
+LOOK_COLUMNS = ("intensity", "area_px", "orientation_deg")
+
+
+def _fit_line(frames: np.ndarray, xy: np.ndarray, t_ref: float, fps: float) -> np.ndarray | None:
+    """Least-squares line of positions (n, 2) against time; position and velocity at t_ref."""
+    if len(frames) < 3:
+        return None
+    t = (np.asarray(frames, float) - t_ref) / fps
+    A = np.column_stack([np.ones_like(t), t])
+    coef, *_ = np.linalg.lstsq(A, xy, rcond=None)
+    return coef  # [[x0, y0], [vx, vy]]
+
+
+def _summary(values: dict[str, np.ndarray]) -> dict[str, float]:
+    """Appearance from :data:`LOOK_COLUMNS` arrays: median intensity and area, mean axis."""
+    out: dict[str, float] = {}
+    if not values or not len(next(iter(values.values()))):
+        return out
+    for col in ("intensity", "area_px"):
+        if col in values:
+            out[col] = float(np.nanmedian(values[col]))
+    if "orientation_deg" in values:
+        z = np.nanmean(np.exp(2j * np.radians(values["orientation_deg"])))
+        out["orient"] = float(np.degrees(np.angle(z)) / 2.0)
+    return out
+
+
+def _line(rows: pd.DataFrame, t_ref: float, fps: float) -> np.ndarray | None:
+    """Least-squares line of ``_x, _y`` against time; position and velocity at t_ref."""
+    return _fit_line(rows["frame"].to_numpy(), rows[["_x", "_y"]].to_numpy(float), t_ref, fps)
+
+
+def _look(rows: pd.DataFrame) -> dict[str, float]:
+    """Appearance of a stretch of track (:func:`_summary`)."""
+    return _summary({c: rows[c].to_numpy(float) for c in LOOK_COLUMNS if c in rows})
+
+
+def _unlike(a: dict[str, float], b: dict[str, float]) -> float:
+    """Squared appearance change: factor 2 in intensity or area, or 30° of axis, cost 1."""
+    cost = 0.0
+    for col in ("intensity", "area_px"):
+        if col in a and col in b and a[col] > 0 and b[col] > 0:
+            cost += (np.log(a[col] / b[col]) / np.log(2.0)) ** 2
+    if "orient" in a and "orient" in b and np.isfinite(a["orient"]) and np.isfinite(b["orient"]):
+        dth = abs(((a["orient"] - b["orient"]) + 90.0) % 180.0 - 90.0)
+        cost += (dth / 30.0) ** 2
+    return cost
+
+
+def _seg(df: pd.DataFrame, idx: np.ndarray, fr: np.ndarray, a: int, b: int) -> pd.DataFrame:
+    return df.iloc[idx[(fr >= a) & (fr <= b)]]
+
+
+def _mismatch(p: np.ndarray, q: np.ndarray, span_s: float) -> float:
+    """Squared mismatch of two fitted lines at their common reference time.
+
+    Position difference plus the velocity difference times ``span_s`` (the time over
+    which the lines were extrapolated), in units of :data:`ENCOUNTER_SIGMA_UM`.
+    """
+    dp = np.hypot(*(p[0] - q[0]))
+    dv = np.hypot(*(p[1] - q[1])) * span_s
+    return float((dp**2 + dv**2) / ENCOUNTER_SIGMA_UM**2)
+
+
+# --------------------------------------------------------------------------- gap closing
+
+
+def _end_states(df: pd.DataFrame, k: int, fps: float, *, tail: bool) -> pd.DataFrame:
+    """Per particle: end (or start) frame, fitted position and velocity, appearance."""
+    g = df.groupby("particle", sort=True)
+    part = g.tail(k) if tail else g.head(k)
+    ref = g["frame"].max() if tail else g["frame"].min()
+    t = (part["frame"].to_numpy() - ref.reindex(part["particle"]).to_numpy()) / fps
+    s = pd.DataFrame(
+        {
+            "particle": part["particle"].to_numpy(),
+            "t": t,
+            "tt": t * t,
+            "x": part["_x"].to_numpy(float),
+            "y": part["_y"].to_numpy(float),
+            "tx": t * part["_x"].to_numpy(float),
+            "ty": t * part["_y"].to_numpy(float),
+        }
+    )
+    m = s.groupby("particle").agg(
+        n=("t", "size"),
+        t=("t", "mean"),
+        tt=("tt", "mean"),
+        x=("x", "mean"),
+        y=("y", "mean"),
+        tx=("tx", "mean"),
+        ty=("ty", "mean"),
+    )
+    var = m["tt"] - m["t"] ** 2
+    ok = (m["n"] >= 2) & (var > 0)
+    safe = var.where(ok, 1.0)
+    vx = ((m["tx"] - m["t"] * m["x"]) / safe).where(ok, 0.0)
+    vy = ((m["ty"] - m["t"] * m["y"]) / safe).where(ok, 0.0)
+    out = pd.DataFrame(
+        {
+            "frame": ref.reindex(m.index).to_numpy(),
+            "x": (m["x"] - vx * m["t"]).to_numpy(),  # fitted position at the end frame
+            "y": (m["y"] - vy * m["t"]).to_numpy(),
+            "vx": vx.to_numpy(),
+            "vy": vy.to_numpy(),
+            "n": m["n"].to_numpy(),
+        },
+        index=m.index,
+    )
+    for col in ("intensity", "area_px"):
+        if col in part:
+            out[col] = part.groupby("particle")[col].median().reindex(m.index).to_numpy()
+    if "orientation_deg" in part:
+        dbl = np.exp(2j * np.radians(part["orientation_deg"].to_numpy(float)))
+        mean = pd.Series(dbl, index=part["particle"].to_numpy()).groupby(level=0).mean()
+        out["orient"] = np.degrees(np.angle(mean.reindex(m.index).to_numpy())) / 2.0
+    return out
+
+
+def _appearance_cost(a: pd.DataFrame, b: pd.DataFrame) -> np.ndarray:
+    """Unlikeness of two track ends: log intensity and area ratios, orientation change.
+
+    Scales: a factor 2 in intensity or area costs 0.25 each (focus changes dim a cell by
+    that much within a few frames, and two touching cells are one blob of twice the
+    size); a 90° orientation change costs 0.5.
+    """
+    cost = np.zeros(len(a))
+    for col in ("intensity", "area_px"):
+        if col in a and col in b:
+            ra = np.abs(
+                np.log(
+                    np.clip(a[col].to_numpy(float), 1e-9, None)
+                    / np.clip(b[col].to_numpy(float), 1e-9, None)
+                )
+            )
+            cost += np.where(np.isfinite(ra), 0.25 * ra / np.log(2.0), 0.0)
+    if "orient" in a and "orient" in b:
+        dth = np.abs(((a["orient"].to_numpy() - b["orient"].to_numpy()) + 90.0) % 180.0 - 90.0)
+        cost += np.where(np.isfinite(dth), 0.5 * dth / 90.0, 0.0)
+    return cost
+
+
+KEEP_COST = 0.5
+
+
+def close_gaps_lap(linked: pd.DataFrame, *, params: LinkParams, fps: float) -> pd.DataFrame:
+    """Join track ends to later track starts by linear assignment (see module doc).
+
+    Gaps up to ``gap_close_frames`` first; then, on what is left, gaps up to
+    ``dim_gap_frames`` between ends and starts dimmer than ``dim_intensity_fraction`` x
+    the median detection: a cell swimming out of focus fades and is lost for longer than
+    a missed detection. Short gaps go first so that a long join cannot jump over the
+    pieces of the same cell in between (two tracks taking turns on one cell).
+    """
+    out = _close_gaps(linked, params=params, fps=fps, gaps=(1, params.gap_close_frames + 1))
+    if params.dim_gap_frames > params.gap_close_frames and "intensity" in out:
+        dim = params.dim_intensity_fraction * float(np.nanmedian(out["intensity"]))
+        gaps = (params.gap_close_frames + 2, params.dim_gap_frames + 1)
+        out = _close_gaps(out, params=params, fps=fps, gaps=gaps, dim_intensity=dim)
+    return out
+
+
+def _close_gaps(
+    linked: pd.DataFrame,
+    *,
+    params: LinkParams,
+    fps: float,
+    gaps: tuple[int, int],
+    dim_intensity: float | None = None,
+) -> pd.DataFrame:
+    """One assignment over gaps of ``gaps[0]..gaps[1]`` frames (ends and starts dimmer
+    than ``dim_intensity`` only, when given)."""
+    from scipy.optimize import linear_sum_assignment
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if linked["particle"].nunique() < 2 or gaps[1] < gaps[0]:
+        return linked
+    df = linked.sort_values(["particle", "frame"], kind="stable")
+    ends = _end_states(df, params.gap_fit_frames, fps, tail=True)
+    starts = _end_states(df, params.gap_fit_frames, fps, tail=False)
+    if dim_intensity is not None:
+        ends = ends[ends["intensity"] < dim_intensity]
+        starts = starts[starts["intensity"] < dim_intensity]
+    cand = []
+    for gap in range(gaps[0], gaps[1] + 1):
+        e = ends.reset_index().assign(frame=lambda d, g=gap: d["frame"] + g)
+        c = e.merge(starts.reset_index(), on="frame", suffixes=("_a", "_b"))
+        c = c[c["particle_a"] != c["particle_b"]]
+        if len(c):
+            cand.append(c.assign(gap=gap))
+    if not cand:
+        return linked
+    c = pd.concat(cand, ignore_index=True)
+    dt = c["gap"].to_numpy() / fps
+    fx = c["x_a"] + c["vx_a"] * dt - c["x_b"]
+    fy = c["y_a"] + c["vy_a"] * dt - c["y_b"]
+    bx = c["x_b"] - c["vx_b"] * dt - c["x_a"]
+    by = c["y_b"] - c["vy_b"] * dt - c["y_a"]
+    res = 0.5 * (np.hypot(fx, fy) + np.hypot(bx, by)).to_numpy()
+    gate = params.gap_base_um + params.gap_speed_um_s * dt
+    a_side = c.filter(like="_a").rename(columns=lambda n: n[:-2])
+    b_side = c.filter(like="_b").rename(columns=lambda n: n[:-2])
+    cost = (res / gate) ** 2 + _appearance_cost(a_side, b_side)
+    if "_orig" in df:
+        # pieces of one trackpy track that a cut separated: trackpy's link is kept unless
+        # the swapped joins are better (cost of the original join at most KEEP_COST)
+        orig = df.groupby("particle")["_orig"].first()
+        same = orig.reindex(c["particle_a"]).to_numpy() == orig.reindex(c["particle_b"]).to_numpy()
+        cost = np.where(same, np.minimum(cost, KEEP_COST), cost)
+    ok = cost < 1.0
+    if not ok.any():
+        return linked
+    c, gain = c[ok].reset_index(drop=True), 1.0 - cost[ok]
+    ra, ia = np.unique(c["particle_a"].to_numpy(), return_inverse=True)
+    rb, ib = np.unique(c["particle_b"].to_numpy(), return_inverse=True)
+    graph = coo_matrix((np.ones(len(c)), (ia, len(ra) + ib)), shape=(len(ra) + len(rb),) * 2)
+    _, comp = connected_components(graph, directed=False)
+    joins = {}
+    edge_comp = comp[ia]
+    for k in np.unique(edge_comp):
+        idx = np.flatnonzero(edge_comp == k)
+        ua, ua_inv = np.unique(ia[idx], return_inverse=True)
+        ub, ub_inv = np.unique(ib[idx], return_inverse=True)
+        mat = np.zeros((len(ua), len(ub)))
+        mat[ua_inv, ub_inv] = gain[idx]
+        r, q = linear_sum_assignment(mat, maximize=True)
+        for i, j in zip(r, q, strict=True):
+            if mat[i, j] > 0:
+                joins[int(rb[ub[j]])] = int(ra[ua[i]])
+    # follow chains a <- b <- c back to their first track
+    root = {}
+    for b in sorted(joins, key=lambda p: starts.loc[p, "frame"]):
+        a = joins[b]
+        root[b] = root.get(a, a)
+    part = linked["particle"].to_numpy()
+    mapped = pd.Series(part).map(root).fillna(pd.Series(part)).to_numpy(np.int64)
+    return linked.assign(particle=mapped)
+
+
+# --------------------------------------------------------------------------- merges
+
+# share of the blob's frames the carrier track must be seen in
+MERGE_COVER_FRACTION = 0.8
+# largest appearance change (squared, :func:`_unlike` units) between the two ends of a
+# bridge: a factor 4 in intensity or area (focus drift over a long merge), or 60° of axis
+MERGE_MAX_UNLIKE = 4.0
+
+# where a cell is inside a blob is known to about a body length, its velocity to about a
+# swimming speed (a reversal changes it by two); looks count as in _unlike
+MERGE_POS_SIGMA_UM = 2.2
+MERGE_VEL_SIGMA_UM_S = 20.0
+# the costs are -2 log likelihood: bridge only when one reading is 3x likelier than the
+# other (a wrong bridge exchanges two cells, four identity errors; no bridge costs one)
+MERGE_MIN_MARGIN = 2.0 * np.log(3.0)
+# nor when even the better reading is unlikely (per part four motion terms and looks;
+# two parts: about the 75th percentile of chi-square with 8 degrees of freedom): the
+# wrong end or start
+MERGE_MAX_COST_PER_PART = 5.0
+
+
+def _part_cost(before: np.ndarray, after: np.ndarray, look_before: dict, look_after: dict) -> float:
+    """Unlikeness of a track entering a blob and one leaving it being the same cell.
+
+    ``before``, ``after``: fitted lines ([[x, y], [vx, vy]]) at the middle of the merge.
+    """
+    dp = np.hypot(*(before[0] - after[0])) / MERGE_POS_SIGMA_UM
+    dv = np.hypot(*(before[1] - after[1])) / MERGE_VEL_SIGMA_UM_S
+    return float(dp**2 + dv**2 + _unlike(look_before, look_after))
+
+
+def bridge_merges(
+    linked: pd.DataFrame,
+    *,
+    max_frames: int,
+    radius_um: float,
+    fit_frames: int = 6,
+    fps: float = 100.0,
+) -> pd.DataFrame:
+    """Join a track that ends in a merged blob to the track that starts where it parts.
+
+    Two touching (or overlapping, or one defocused beside the other) cells are detected
+    as one blob, which one track carries; the other cell's track ends there (end A within
+    ``radius_um`` of the carrier M one frame later) and a new one starts where the cells
+    part (start B within ``radius_um`` of M one frame before), up to ``max_frames``
+    later. Such an end and start are the same cell: B takes A's label. Which of the two
+    tracks leaving the blob is A's cell and which is M's is decided as for a crossing:
+    by lines fitted over ``fit_frames`` frames before the merge (A, M) and after the
+    parting (B, M), compared at the middle of the merge (:func:`_part_cost`), and by
+    appearance. Where the carrier is seen on one side only, the comparison is with that
+    side alone.
+
+    A bridge is left open (a fragment, one identity error, rather than a possible
+    exchange of two cells, four) when the two readings are within
+    :data:`MERGE_MIN_MARGIN`, when the better one costs more than
+    :data:`MERGE_MAX_COST_PER_PART` per part, when two candidate starts are as good,
+    or when a third track beside the blob was already joined across it.
+
+    ``linked`` has ``particle, frame, _x, _y`` (and optionally ``intensity``,
+    ``area_px``, ``orientation_deg``); returns it with ``particle`` relabelled.
+    """
+    if max_frames <= 0 or linked["particle"].nunique() < 2:
+        return linked
+    df = linked.sort_values(["particle", "frame"], kind="stable").reset_index(drop=True)
+    part = df["particle"].to_numpy().copy()
+    frame = df["frame"].to_numpy()
+    xy = df[["_x", "_y"]].to_numpy(float)
+    looks = {c: df[c].to_numpy(float) for c in LOOK_COLUMNS if c in df}
+    f_min, f_max = int(frame.min()), int(frame.max())
+    by_frame = np.argsort(frame, kind="stable")
+    bounds = np.searchsorted(frame[by_frame], np.arange(f_min, f_max + 2))
+    rows_of = {int(p): np.asarray(ix) for p, ix in df.groupby("particle").indices.items()}
+    first = {p: int(frame[ix[0]]) for p, ix in rows_of.items()}
+    last = {p: int(frame[ix[-1]]) for p, ix in rows_of.items()}
+    ends = sorted((f, p) for p, f in last.items() if f < f_max)  # a heap (sorted)
+    starts = sorted((f, p) for p, f in first.items() if f > f_min)
+    start_frames = np.array([f for f, _ in starts])
+    k = fit_frames
+
+    def at(p: int, f: int) -> int | None:
+        ix = rows_of[p]
+        j = np.searchsorted(frame[ix], f)
+        return int(ix[j]) if j < len(ix) and frame[ix[j]] == f else None
+
+    def crowded(a: int, m: int, b: int, fa: int, fb: int) -> bool:
+        """A third cell lost in the blob and already joined across it: a track beside
+        the blob that misses frames while it lasts. Which cell leaves where is then a
+        guess between three, and that join has made it already."""
+        im = rows_of[m][(frame[rows_of[m]] > fa) & (frame[rows_of[m]] < fb)]
+        others = set()
+        for r in im:
+            f = frame[r]
+            here = by_frame[bounds[f - f_min] : bounds[f + 1 - f_min]]
+            near = np.hypot(*(xy[here] - xy[r]).T) <= radius_um
+            others.update(int(q) for q in part[here[near]])
+        for q in others - {a, m, b}:
+            fq = frame[rows_of[q]]
+            jump = (np.diff(fq) > 1) & (fq[:-1] >= fa) & (fq[1:] <= fb)
+            if jump.any():
+                return True
+        return False
+
+    def decide(a: int, m: int, b: int, fa: int, fb: int) -> tuple[float, bool] | None:
+        """(cost per part, swapped) of the better reading of A, M -> B, M; None: unsure."""
+
+        def seg(p: int, lo: int, hi: int) -> np.ndarray:
+            ix = rows_of[p]
+            return ix[(frame[ix] >= lo) & (frame[ix] <= hi)]
+
+        segs = [seg(a, fa - k + 1, fa), seg(m, fa - k + 1, fa), seg(b, fb, fb + k - 1)]
+        segs.append(seg(m, fb, fb + k - 1))
+        t_mid = 0.5 * (fa + fb)
+        la, lm, lb, ln = (_fit_line(frame[ix], xy[ix], t_mid, fps) for ix in segs)
+        if la is None or lb is None:
+            return None
+        look_a, look_m, look_b, look_n = (
+            _summary({c: v[ix] for c, v in looks.items()}) for ix in segs
+        )
+        straight = _part_cost(la, lb, look_a, look_b)
+        swapped, parts = np.inf, 1
+        # where the carrier is seen on both sides, its own continuity counts too; where
+        # only on one side, that side is the alternative
+        if lm is not None and ln is not None:
+            straight += _part_cost(lm, ln, look_m, look_n)
+            swapped = _part_cost(la, ln, look_a, look_n) + _part_cost(lm, lb, look_m, look_b)
+            parts = 2
+        elif ln is not None:
+            swapped = _part_cost(la, ln, look_a, look_n)
+        elif lm is not None:
+            swapped = _part_cost(lm, lb, look_m, look_b)
+        if abs(swapped - straight) < MERGE_MIN_MARGIN:
+            return None  # a wrong guess costs two swaps and two fragments; leave it
+        swap = swapped < straight
+        cost = min(straight, swapped) / parts
+        if cost > MERGE_MAX_COST_PER_PART:
+            return None
+        if _unlike(look_a, look_n if swap else look_b) > MERGE_MAX_UNLIKE:
+            return None
+        return cost, swap
+
+    while ends:
+        fa, a = heapq.heappop(ends)
+        if a not in rows_of or last[a] != fa or fa + 1 > f_max:
+            continue  # label extended (or gone) by an earlier bridge
+        ia = int(rows_of[a][-1])
+        here = by_frame[bounds[fa + 1 - f_min] : bounds[fa + 2 - f_min]]
+        d = np.hypot(*(xy[here] - xy[ia]).T)
+        carriers = {int(part[r]) for r in here[(d <= radius_um) & (part[here] != a)]}
+        lo, hi = np.searchsorted(start_frames, [fa + 2, fa + max_frames + 2])
+        options = []
+        for m in sorted(carriers):
+            mf = frame[rows_of[m]]
+            for fb, b in starts[lo:hi]:
+                if b in (a, m) or b not in rows_of or first[b] != fb:
+                    continue
+                im = at(m, fb - 1)
+                if im is None or np.hypot(*(xy[rows_of[b][0]] - xy[im])) > radius_um:
+                    continue
+                if np.count_nonzero((mf > fa) & (mf < fb)) < MERGE_COVER_FRACTION * (fb - fa - 1):
+                    continue
+                got = None if crowded(a, m, b, fa, fb) else decide(a, m, b, fa, fb)
+                if got is not None:
+                    options.append((got[0], got[1], m, b, fb))
+        options.sort()
+        if not options or (len(options) > 1 and options[1][0] - options[0][0] < MERGE_MIN_MARGIN):
+            continue  # no reading, or two as good (three cells in one blob): leave it
+        _, swap, m, b, fb = options[0]
+        ib_rows = rows_of.pop(b)
+        if swap:  # A's cell leaves the blob on the carrier's track, M's on B's
+            im_rows = rows_of[m]
+            after = im_rows[frame[im_rows] >= fb]
+            part[after], part[ib_rows] = a, m
+            rows_of[a] = np.concatenate([rows_of[a], after])
+            rows_of[m] = np.concatenate([im_rows[frame[im_rows] < fb], ib_rows])
+        else:
+            part[ib_rows] = a
+            rows_of[a] = np.concatenate([rows_of[a], ib_rows])
+        for p in (a, m):  # their new ends may meet the next blob
+            last[p] = int(frame[rows_of[p][-1]])
+            heapq.heappush(ends, (last[p], p))
+    return df.assign(particle=part)

@@ -1,0 +1,133 @@
+"""The worker interpreter beside a run (green channel, figures): same outputs, safe fallbacks."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from bacttrack import _worker, pipeline
+from bacttrack.params import PipelineParams
+from bacttrack.synth import draw_recording, write_recording
+
+FOUR = PipelineParams.from_dict({"stack": {"threads": 4}})  # a worker whatever the machine
+TABLES = ("frames.csv", "runs.csv", "tracks_red.csv", "tracks_green.csv")
+
+
+@pytest.fixture(autouse=True)
+def offload_any_size(monkeypatch):
+    """The green channel goes to the worker however small the test recording."""
+    monkeypatch.setattr(pipeline, "OFFLOAD_MIN_PIXEL_FRAMES", 0)
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    d = tmp_path_factory.mktemp("worker")
+    rec = draw_recording(n_cells=6, shape=(128, 128), n_frames=80, seed=5, render=False)
+    write_recording(rec, d / "rec")
+    return d / "rec.tif"
+
+
+@pytest.fixture(scope="module")
+def alone(stack, tmp_path_factory):
+    """The run in one process (no worker): the reference outputs."""
+    out = tmp_path_factory.mktemp("alone") / "out"
+    mp = pytest.MonkeyPatch()
+    mp.setenv("BACTTRACK_WORKER", "0")
+    try:
+        pipeline.run_recording(stack, out, params=FOUR)
+    finally:
+        mp.undo()
+    return _outputs(out)
+
+
+def _outputs(out):
+    files = {n: (out / n).read_bytes() for n in TABLES}
+    files.update({p.name: p.read_bytes() for p in sorted((out / "plots").glob("*.png"))})
+    return files
+
+
+def _spy(monkeypatch, base=_worker.Worker):
+    jobs = []
+
+    class Spy(base):
+        def submit(self, kind, *args, **kwargs):
+            sent = super().submit(kind, *args, **kwargs)
+            if sent:
+                jobs.append(kind)
+            return sent
+
+    monkeypatch.setattr(_worker, "Worker", Spy)
+    return jobs
+
+
+def test_worker_gives_the_same_outputs(stack, alone, tmp_path, monkeypatch):
+    jobs = _spy(monkeypatch)
+    summary = pipeline.run_recording(stack, tmp_path / "out", params=FOUR)
+    assert jobs == ["track", "plots"]  # the green channel, then the figures
+    assert summary["wall_time_s"]["plots_drawing"] > 0
+    got = _outputs(tmp_path / "out")
+    assert len(alone["frames.csv"]) > 1000 and sum(n.endswith(".png") for n in alone) == 8
+    assert got == alone  # tables and PNGs byte for byte
+    assert "figures" in (tmp_path / "out" / "report.html").read_text()
+
+
+def test_few_cores_start_no_worker(monkeypatch):
+    assert pipeline.start_worker("all", pipeline.WORKER_MIN_CORES - 1) is None
+    monkeypatch.setenv("BACTTRACK_WORKER", "0")
+    assert pipeline.start_worker("all", 8) is None
+
+
+@pytest.mark.slow
+def test_a_dead_worker_leaves_its_jobs_here(stack, alone, tmp_path, monkeypatch):
+    class Dead(_worker.Worker):
+        def submit(self, kind, *args, **kwargs):
+            if self._proc is not None:
+                self._proc.kill()
+                self._proc.wait()
+            return super().submit(kind, *args, **kwargs)
+
+    _spy(monkeypatch, Dead)
+    pipeline.run_recording(stack, tmp_path / "out", params=FOUR)
+    assert _outputs(tmp_path / "out") == alone
+
+
+@pytest.mark.slow
+def test_failing_jobs_are_done_here(stack, alone, tmp_path, monkeypatch):
+    class Garbled(_worker.Worker):
+        def submit(self, kind, *args, **kwargs):  # jobs the child cannot do
+            if kind == "track":
+                return super().submit(kind, {"path": tmp_path / "missing.tif"}, "green")
+            return super().submit(kind, "not a table", None, None, str(tmp_path / "x"))
+
+    jobs = _spy(monkeypatch, Garbled)
+    pipeline.run_recording(stack, tmp_path / "out", params=FOUR)
+    assert jobs == ["track"]  # a failed job closes the worker: the figures are drawn here
+    assert _outputs(tmp_path / "out") == alone
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.slow
+def test_script_without_main_guard_runs_once(stack, tmp_path):
+    """A user's script calling bacttrack at module level (no ``__main__`` guard) is not
+    re-run by the worker, as multiprocessing's spawn would re-run it."""
+    marker = tmp_path / "count.txt"
+    script = tmp_path / "user_script.py"
+    script.write_text(
+        textwrap.dedent(
+            f"""
+            from bacttrack.params import PipelineParams
+            from bacttrack.pipeline import run_recording
+            with open({str(marker)!r}, "a") as fh:
+                fh.write("x")
+            params = PipelineParams.from_dict({{"stack": {{"threads": 4}}}})
+            run_recording({str(stack)!r}, {str(tmp_path / "out")!r}, params=params)
+            """
+        )
+    )
+    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert marker.read_text() == "x"
+    assert sum(1 for _ in (tmp_path / "out" / "plots").glob("*.png")) == 8
