@@ -335,9 +335,7 @@ class LinkParams(_Params):
         _check(self.merge_bridge_frames >= 0, "merge_bridge_frames", "must be >= 0 (0 disables)")
         _check(self.merge_radius_um > 0, "merge_radius_um", "must be > 0 (µm)")
         _check(self.dim_gap_frames >= 0, "dim_gap_frames", "must be >= 0")
-        _check(
-            0 <= self.dim_intensity_fraction <= 1, "dim_intensity_fraction", "must be in [0, 1]"
-        )
+        _check(0 <= self.dim_intensity_fraction <= 1, "dim_intensity_fraction", "must be in [0, 1]")
 
 
 @dataclass(frozen=True)
