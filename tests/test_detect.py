@@ -300,3 +300,195 @@ def test_input_frames_are_not_modified(rods):
     before = hot.copy()
     detect_channel(hot, params=DetectParams.red(), pixel_size_um=PX)
     np.testing.assert_array_equal(hot, before)
+
+
+# ------------------------------------------------- the vectorised parts, against direct forms
+
+
+def _direct_moments(yy, xx, w, region, n):
+    """Per region, one at a time: weighted centre (mean of the pixels where the weights sum
+    to <= 0) and the second-moment ellipse of the clipped weights from ``np.linalg.eigh``."""
+    out = {k: np.zeros(n) for k in ("y", "x", "major", "minor", "orientation_deg")}
+    for r in range(n):
+        m = region == r
+        y, x, wr = yy[m], xx[m], w[m]
+        if wr.sum() > 0:
+            out["y"][r], out["x"][r] = (wr * y).sum() / wr.sum(), (wr * x).sum() / wr.sum()
+        else:
+            out["y"][r], out["x"][r] = y.mean(), x.mean()
+        ws = np.clip(wr, 0, None)
+        my, mx = (ws * y).sum() / ws.sum(), (ws * x).sum() / ws.sum()
+        cov = np.cov(np.vstack([x - mx, y - my]), aweights=ws, bias=True)
+        lam, vec = np.linalg.eigh(cov)  # ascending; columns (x, y)
+        out["major"][r], out["minor"][r] = 4 * np.sqrt(lam[1]), 4 * np.sqrt(max(lam[0], 0))
+        ang = np.degrees(np.arctan2(vec[1, 1], vec[0, 1]))
+        out["orientation_deg"][r] = (ang + 90) % 180 - 90 if (ang + 90) % 180 else 90.0
+    return out
+
+
+def test_child_moments_equal_a_direct_per_region_computation():
+    from bacttrack.detect.objects import _moments
+
+    rng = np.random.default_rng(8)
+    n, p, b = 5, 400, 2
+    lab = rng.integers(0, n, p)
+    lab[:n] = np.arange(n)
+    centre = rng.uniform(20, 300, (n, 2))
+    # parents (binned px) scattered around their region's centre, children b x b each
+    py = np.rint(centre[lab, 0] / b + rng.normal(0, 3, p)).astype(int)
+    px = np.rint(centre[lab, 1] / b + rng.normal(0, 1.5, p)).astype(int)
+    dys, dxs = np.repeat(np.arange(b), b), np.tile(np.arange(b), b)
+    w = rng.normal(5, 4, (b * b, p)).astype(np.float32)
+    w[:, lab == 3] = -np.abs(w[:, lab == 3])  # region 3: weights sum <= 0 -> pixel mean
+    w[0, lab == 3] = 1.0  # ... but some clipped weight for its shape
+    core = rng.random((b * b, p)) < 0.8
+    core[0] = True
+    got = _moments(b * py, b * px, dys, dxs, lab, w, core, n)
+    k, j = np.nonzero(core)
+    yy, xx = (b * py[j] + dys[k]).astype(float), (b * px[j] + dxs[k]).astype(float)
+    ref = _direct_moments(yy, xx, w[k, j].astype(float), lab[j], n)
+    for key in ("y", "x", "major", "minor"):
+        np.testing.assert_allclose(got[key], ref[key], rtol=0, atol=1e-8, err_msg=key)
+    dang = (got["orientation_deg"] - ref["orientation_deg"] + 90) % 180 - 90
+    np.testing.assert_allclose(dang, 0, atol=1e-6)
+    assert (got["orientation_deg"] > -90).all() and (got["orientation_deg"] <= 90).all()
+
+
+def test_hot_pixel_children_equal_the_corrected_residual():
+    from bacttrack.detect.background import BlockModel
+    from bacttrack.detect.crops import _HotPixels
+    from bacttrack.detect.filter import _bin
+
+    rng = np.random.default_rng(9)
+    n, ny, nx, b = 3, 21, 30, 2  # odd height: the last row has no binned parent
+    raw = rng.integers(100, 300, (n, ny, nx)).astype(np.uint16)
+    bg = rng.uniform(100, 200, (ny, nx)).astype(np.float32)
+    hy, hx = np.array([0, 5, 5, 20, 9]), np.array([0, 7, 8, 3, 29])
+    raw[:, hy, hx] = 60000
+    model = BlockModel(0, n, bg, hy, hx, 1.0, 1.0, 1.0, np.zeros((1, 1), np.float32))
+    # the direct form: every hot pixel replaced by background + median of its neighbours'
+    # residual (rounded, raw dtype), then the whole frame minus the background
+    fixed = raw.astype(np.float32)
+    for y, x in zip(hy, hx, strict=True):
+        nb = [
+            (min(max(y + dy, 0), ny - 1), min(max(x + dx, 0), nx - 1))
+            for dy in (-1, 0, 1)
+            for dx in (-1, 0, 1)
+            if dy or dx
+        ]
+        for t in range(n):
+            med = np.median([raw[t, a, c] - np.float32(bg[a, c]) for a, c in nb])
+            fixed[t, y, x] = np.float32(np.rint(med + bg[y, x]))
+    resid = fixed - bg
+    t, py, px = (a.ravel() for a in np.meshgrid(*map(np.arange, (n, ny // b, nx // b))))
+    dys, dxs = np.repeat(np.arange(b), b), np.tile(np.arange(b), b)
+    want = resid[t[None], b * py[None] + dys[:, None], b * px[None] + dxs[:, None]]
+    wide = np.zeros((n, ny, nx + 5), np.uint16)
+    wide[..., :nx] = raw
+    for frames in (raw, wide[..., :nx]):  # C-contiguous and strided chunks
+        braw = _bin(frames, b)
+        hot = _HotPixels(frames, model, b, braw)
+        got = hot.children(t, py, px, dys, dxs)
+        # hot children: (raw - bg) + (fixed - raw) in float32, 60000 counts -> ulp 0.004
+        is_hot = np.zeros((ny, nx), bool)
+        is_hot[hy, hx] = True
+        at_hot = is_hot[b * py[None] + dys[:, None], b * px[None] + dxs[:, None]]
+        assert at_hot.sum() == n * 4  # (20, 3) has no parent
+        np.testing.assert_array_equal(got[~at_hot], want[~at_hot])
+        np.testing.assert_allclose(got[at_hot], want[at_hot], rtol=0, atol=0.01)
+        # the binned chunk got the same corrections
+        np.testing.assert_allclose(braw, _bin(fixed, b), rtol=0, atol=1e-3)
+
+
+def _shelves_direct(h, w, gap, width):
+    """Shelf packing one crop at a time (tallest first, stable)."""
+    origin, y, x, shelf = np.zeros((len(h), 2), int), gap, gap, 0
+    for i in np.argsort(-h, kind="stable"):
+        if x + w[i] + gap > width:
+            y, x, shelf = y + shelf + gap, gap, 0
+        origin[i] = (y, x)
+        x += w[i] + gap
+        shelf = max(shelf, h[i])
+    return origin, (y + shelf + gap, width)
+
+
+def test_layout_equals_one_crop_at_a_time_and_packs_frames_tightly():
+    from bacttrack.detect.crops import _layout, _packed
+
+    rng = np.random.default_rng(10)
+    for _ in range(50):
+        m, gap = int(rng.integers(1, 120)), int(rng.integers(1, 9))
+        h, w = rng.integers(1, 50, m), rng.integers(1, 50, m)
+        crops = np.column_stack([np.zeros(m, int), np.zeros(m, int), h, np.zeros(m, int), w])
+        width = int(w.max()) + 2 * gap + int(rng.integers(0, 200))
+        origin, shape = _layout(crops, gap, width)
+        ref_origin, ref_shape = _shelves_direct(h, w, gap, width)
+        assert shape == ref_shape
+        np.testing.assert_array_equal(origin, ref_origin)
+        # packed: every crop inside, at least ``gap`` from the others and from the border
+        origin, (hh, ww) = _packed(crops, gap)
+        img = np.zeros((hh + gap, ww + gap), int)
+        for (oy, ox), a, c in zip(origin, h, w, strict=True):
+            img[oy - gap : oy + a, ox - gap : ox + c] += 1
+        assert img.max() == 1 and origin.min() >= gap
+        assert (origin[:, 0] + h <= hh - gap).all() and (origin[:, 1] + w <= ww - gap).all()
+    # 16 whole frames: 4 shelves of 4, not the ragged 3-per-shelf square-root width
+    frames = np.tile([0, 0, 256, 0, 256], (16, 1))
+    _, (hh, ww) = _packed(frames, 8)
+    assert hh * ww <= 1.03 * 16 * (256 + 8) ** 2
+
+
+def test_frame_boxes_equal_find_objects():
+    from bacttrack.detect.crops import _frame_boxes
+
+    rng = np.random.default_rng(11)
+    active = ndi.gaussian_filter(rng.normal(size=(4, 40, 50)), (0, 2, 2)) > 0.15
+    struct = np.zeros((3, 3, 3), bool)
+    struct[1] = True  # 8-connected within a frame, as the coarse pass
+    lab, n = ndi.label(active, structure=struct)
+    assert n > 10
+    want = [
+        (s[0].start, s[1].start, s[1].stop, s[2].start, s[2].stop) for s in ndi.find_objects(lab)
+    ]
+    np.testing.assert_array_equal(_frame_boxes(active, lab, n), np.array(want))
+
+
+def test_touching_objects_split_like_one_watershed_per_region():
+    from skimage.segmentation import watershed
+
+    from bacttrack.detect.objects import _regions
+
+    yy, xx = np.mgrid[0:90, 0:140]
+
+    def blob(y, x, a):
+        return a * np.exp(-((yy - y) ** 2 + (xx - x) ** 2) / (2 * 3.0**2))
+
+    # two pairs of touching blobs (one pair tall, one wide), one lone blob, one triple;
+    # unequal amplitudes and sub-pixel centres: no exactly equal values, whose order in
+    # the flood would depend on where a region sits in the watershed image
+    peaks = [(20, 20), (20, 34), (60, 25), (74, 25), (45, 70), (30, 105), (30, 119), (44, 112)]
+    amp = [1.0, 0.93, 0.87, 1.1, 0.8, 1.05, 0.97, 0.9]
+    filt = sum(
+        blob(y + 0.13 * i, x - 0.07 * i, a)
+        for i, ((y, x), a) in enumerate(zip(peaks, amp, strict=True))
+    ).astype(np.float32)
+    owner = np.zeros(filt.shape, np.int32)
+    owner[:, -3:] = owner[:, :3] = owner[:3] = owner[-3:] = -1
+    idx, lab, peak = _regions(
+        filt, owner, high=0.5, low=0.1, min_area=1, max_area=1e9, split_size=5
+    )
+    assert len(peak) == len(peaks)
+    got = np.full(filt.size, -1)
+    got[idx] = lab
+    got = got.reshape(filt.shape)
+    assert sorted(got[y, x] for y, x in peaks) == list(range(len(peaks)))
+    # reference: each hysteresis region flooded alone from its own maxima
+    regions, n = ndi.label((filt > 0.1) & (owner >= 0))
+    for r in range(1, n + 1):
+        mine = [(y, x) for y, x in peaks if regions[y, x] == r]
+        seeds = np.zeros(filt.shape, np.int32)
+        for i, (y, x) in enumerate(mine):
+            seeds[y, x] = i + 1
+        ws = watershed(-filt, seeds, mask=regions == r)
+        for i, (y, x) in enumerate(mine):
+            np.testing.assert_array_equal(got == got[y, x], ws == i + 1)

@@ -22,9 +22,13 @@ Pipeline per block of frames (``DetectParams.background_block_frames``):
 Steps 4-6 run on the residual block-summed ``BIN`` x ``BIN`` (2: a quarter of the pixels,
 filter sigma / 2); step 7 maps each region's pixels back to their full-resolution
 children (filtered value bilinearly interpolated) and measures the full-resolution
-residual. Local maxima for splitting touching objects are tested only at the pixels
-above the seed threshold (gathers of their neighbours, no maximum filter), and all the
-regions of a mosaic that need splitting are flooded by one watershed call.
+residual: the children's sums are taken per binned pixel first (its children sit at
+whole-pixel offsets from its first one), so the bincounts run over the binned pixels.
+Local maxima for splitting touching objects are tested only at the pixels above the
+seed threshold (gathers of their neighbours, no maximum filter), and all the regions of
+a mosaic that need splitting (two or more maxima that a dip separates) are flooded by
+one watershed call. Beyond the filter and the labels, whose cost grows with the pixels,
+no step sorts or scans the labelled pixels per region.
 
 With ``tile_skip`` a cheap first pass on the residual block-summed 4 x 4 and box-summed
 to the object width (a matched filter at 1/16 of the pixels) finds where there is

@@ -71,12 +71,11 @@ def _active_crops(
     thr = settings.COARSE_THRESHOLD_FRACTION * params.threshold_sigma * model.coarse_sigma
     struct = np.zeros((3, 3, 3), bool)
     struct[1] = True  # connect within a frame only
-    lab, n = ndi.label(coarse > thr, structure=struct)
+    active = coarse > thr
+    lab, n = ndi.label(active, structure=struct)
     if n == 0:
         return np.zeros((0, 9), int)
-    box = np.array(
-        [(s[0].start, s[1].start, s[1].stop, s[2].start, s[2].stop) for s in ndi.find_objects(lab)]
-    )
+    box = _frame_boxes(active, lab, n)
     ny, nx = shape[0] - shape[0] % settings.BIN, shape[1] - shape[1] % settings.BIN
     core = np.column_stack(
         [
@@ -97,6 +96,24 @@ def _active_crops(
         ]
     )
     return crops[np.argsort(crops[:, 0], kind="stable")]
+
+
+def _frame_boxes(active: np.ndarray, lab: np.ndarray, n: int) -> np.ndarray:
+    """``t, y0, y1, x0, x1`` (n, 5) of labels 1..n of ``lab`` (n_frames, Y, X), each
+    within one frame, ``active`` = ``lab > 0``: what ``ndi.find_objects`` gives, by
+    ``ufunc.at`` over the active pixels instead of a slice object per label."""
+    at = np.flatnonzero(active)  # then divmod: several times faster than a 3-D nonzero
+    j = np.take(lab, at) - 1
+    t, yx = np.divmod(at, active.shape[1] * active.shape[2])
+    y, x = np.divmod(yx, active.shape[2])
+    box = np.zeros((n, 5), int)
+    box[j, 0] = t
+    box[:, 1] = box[:, 3] = np.iinfo(int).max
+    np.minimum.at(box[:, 1], j, y)
+    np.maximum.at(box[:, 2], j, y + 1)
+    np.minimum.at(box[:, 3], j, x)
+    np.maximum.at(box[:, 4], j, x + 1)
+    return box
 
 
 def _full_crops(n: int, ny: int, nx: int) -> np.ndarray:
@@ -172,20 +189,50 @@ def _owned(
 def _layout(crops: np.ndarray, gap: int, width: int) -> tuple[np.ndarray, tuple[int, int]]:
     """Shelf-pack crops (tallest first) into a mosaic ``width`` wide.
 
+    Crops go left to right onto a shelf, ``gap`` apart, until the next one would pass
+    ``width``; then a new shelf starts ``gap`` below the tallest crop of the last one
+    (``width`` must hold the widest crop and two gaps). One step per shelf, not per crop.
+
     Returns the (m, 2) mosaic origins (row, column) and the mosaic shape.
     """
     h = crops[:, 2] - crops[:, 1]
     w = crops[:, 4] - crops[:, 3]
+    order = np.argsort(-h, kind="stable")
+    end = np.cumsum(w[order] + gap)  # right end (+ gap) of each crop if all were on one shelf
     origin = np.zeros((len(crops), 2), int)
-    y = x = gap
-    shelf = 0
-    for i in np.argsort(-h, kind="stable"):
-        if x + w[i] + gap > width:
-            y, x, shelf = y + shelf + gap, gap, 0
-        origin[i] = (y, x)
-        x += w[i] + gap
-        shelf = max(shelf, h[i])
+    y, i, m, shelf = gap, 0, len(order), 0
+    while i < m:
+        before = end[i - 1] if i else 0
+        # the crops i..j-1 fit: gap + (end[k] - before) <= width for k < j
+        j = max(i + 1, int(np.searchsorted(end, width - gap + before, side="right")))
+        sel = order[i:j]
+        origin[sel, 0] = y
+        origin[sel, 1] = end[i:j] - before - w[sel]
+        shelf = int(h[order[i]])
+        if j < m:
+            y += shelf + gap
+        i = j
     return origin, (y + shelf + gap, width)
+
+
+def _packed(crops: np.ndarray, gap: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """:func:`_layout` of crops about as wide as the square root of their area; for up to
+    64 crops, the smallest of that mosaic and those whose width holds a whole number of the
+    widest crops (equal crops, e.g. the whole frames of a crowded chunk, then leave no
+    ragged shelves: 16 frames of 256 x 256 px filled 2/3 of the square-root mosaic).
+    """
+    area = int(((crops[:, 2] - crops[:, 1] + gap) * (crops[:, 4] - crops[:, 3] + gap)).sum())
+    wmax = int((crops[:, 4] - crops[:, 3]).max()) + gap
+    side = max(int(np.ceil(np.sqrt(area))), wmax + gap)
+    widths = [side]
+    if len(crops) <= 64:  # few crops: ragged shelves waste much, two more layouts cost little
+        widths += [gap + k * wmax for k in (side // wmax, side // wmax + 1) if k >= 1]
+    best = None
+    for width in dict.fromkeys(widths):
+        origin, shape = _layout(crops, gap, max(width, wmax + gap))
+        if best is None or shape[0] * shape[1] < best[1][0] * best[1][1]:
+            best = (origin, shape)
+    return best
 
 
 def _batches(crops: np.ndarray, gap: int) -> list[np.ndarray]:
@@ -224,13 +271,12 @@ def _mosaic(
     origin : ndarray, shape (m, 2)
         Mosaic (row, column) of each crop's first pixel.
     """
-    area = int(((crops[:, 2] - crops[:, 1] + gap) * (crops[:, 4] - crops[:, 3] + gap)).sum())
-    width = max(int(np.ceil(np.sqrt(area))), int((crops[:, 4] - crops[:, 3]).max()) + 2 * gap)
-    origin, shape = _layout(crops, gap, width)
+    origin, shape = _packed(crops, gap)
     canvas = np.zeros(shape, np.float32)
     owner = np.full(shape, -1, np.int32)
-    for i, (t, y0, y1, x0, x1) in enumerate(crops[:, :5].tolist()):
-        oy, ox = origin[i].tolist()
+    for i, ((t, y0, y1, x0, x1), (oy, ox)) in enumerate(
+        zip(crops[:, :5].tolist(), origin.tolist(), strict=True)
+    ):
         canvas[oy : oy + y1 - y0, ox : ox + x1 - x0] = resid[t, y0:y1, x0:x1]
         owner[oy : oy + y1 - y0, ox : ox + x1 - x0] = i
     return canvas, owner, origin
@@ -238,31 +284,44 @@ def _mosaic(
 
 class _HotPixels:
     """Hot-pixel corrections of a raw chunk: added to its binned copy ``braw`` (in place)
-    and, by :meth:`residual`, to full-resolution pixels read from ``raw``."""
+    and, by :meth:`children`, to full-resolution pixels read from ``raw``."""
 
     def __init__(self, raw: np.ndarray, model: BlockModel, b: int, braw: np.ndarray):
-        self.raw, self.background = raw, model.background
+        self.raw, self.background, self.b = raw, model.background, b
         self.flat = raw.reshape(-1) if raw.flags.c_contiguous else None
         self.delta = _hot_pixel_deltas(raw, model)
-        self.ids = None
+        self.ids = self.hot_parent = None
         if self.delta.shape[1]:
             hy, hx = model.hot_y, model.hot_x
             ok = (hy // b < braw.shape[1]) & (hx // b < braw.shape[2])
             np.add.at(braw, (slice(None), hy[ok] // b, hx[ok] // b), self.delta[:, ok])
             self.ids = np.full(raw.shape[1:], -1, np.int32)
             self.ids[hy, hx] = np.arange(hy.size)
+            # binned pixels with a hot child: only their children look the corrections up
+            self.hot_parent = np.zeros(braw.shape[1:], bool)
+            self.hot_parent[hy[ok] // b, hx[ok] // b] = True
 
-    def residual(self, t: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """Background-subtracted, hot-pixel corrected values of pixels (t, y, x), float32."""
-        _, ny, nx = self.raw.shape
+    def children(
+        self, t: np.ndarray, hy: np.ndarray, hx: np.ndarray, dys: np.ndarray, dxs: np.ndarray
+    ) -> np.ndarray:
+        """Background-subtracted, hot-pixel corrected values of the full-resolution children
+        ``(t, b hy + dys[k], b hx + dxs[k])`` of binned pixels ``(t, hy, hx)`` (p,):
+        (c, p) float32 for ``c = len(dys)`` offsets."""
+        n, ny, nx = self.raw.shape
+        # np.take with intp indices: the fastest gather (other index types are converted)
+        pix = (self.b * hy) * nx + self.b * hx
+        off = (dys * nx + dxs).astype(np.intp)[:, None]
+        at = pix[None] + off  # (c, p) flat indices within a frame
         if self.flat is not None:
-            v = self.flat[(t * ny + y) * nx + x]
+            v = np.take(self.flat, (pix + t * (ny * nx))[None] + off)
         else:
-            v = self.raw[t, y, x]
-        w = v.astype(np.float32) - self.background.ravel()[y * nx + x]
+            v = self.raw[t[None], at // nx, at % nx]
+        w = v.astype(np.float32)
+        w -= np.take(self.background.ravel(), at)
         if self.ids is not None:
-            h = self.ids.ravel()[y * nx + x]
-            k = np.flatnonzero(h >= 0)
-            if k.size:
-                w[k] += self.delta[t[k], h[k]]
+            m = np.flatnonzero(self.hot_parent.ravel()[hy * self.hot_parent.shape[1] + hx])
+            if m.size:
+                h = self.ids.ravel()[at[:, m]]
+                k, j = np.nonzero(h >= 0)
+                w[k, m[j]] += self.delta[t[m[j]], h[k, j]]
         return w

@@ -12,7 +12,7 @@ from skimage.segmentation import watershed
 from ..params import DetectParams
 from . import settings
 from .background import BlockModel
-from .crops import _HotPixels, _layout
+from .crops import _HotPixels, _packed
 from .filter import matched_filter
 
 
@@ -91,9 +91,9 @@ def _local_maxima(fv: np.ndarray, cand: np.ndarray, width: int, size: int) -> np
         ((dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1) if dy or dx),
         key=lambda o: o[0] ** 2 + o[1] ** 2,
     )
-    v = fv[cand]
+    v = np.take(fv, cand)
     for dy, dx in offs:
-        keep = v >= fv[cand + (dy * width + dx)]
+        keep = v >= np.take(fv, cand + (dy * width + dx))
         cand, v = cand[keep], v[keep]
         if cand.size == 0:
             break
@@ -117,7 +117,7 @@ def _split_merged(
     regions with two or more are examined. Returns the new number of labels.
     """
     fv = filt.ravel()
-    cand = idx[fv[idx] > high]
+    cand = idx[np.take(fv, idx) > high]
     if cand.size < 2:
         return n
     mxs = _local_maxima(fv, cand, filt.shape[1], size)
@@ -146,39 +146,42 @@ def _split_merged(
     seed_region = g_region[chosen]
     pos = peaks[chosen]
     split = np.unique(seed_region)
-    sel = idx[np.isin(lab_idx, split)]
-    reg = np.searchsorted(split, lab.ravel()[sel])
-    order = np.argsort(reg, kind="stable")
-    sel, reg = sel[order], reg[order]
+    # region ordinal of every label (-1: not split); lookups, no sort of the pixels
+    ordinal = np.full(n + 1, -1, np.intp)
+    ordinal[split] = np.arange(len(split))
+    reg = ordinal[lab_idx]
+    inside = reg >= 0
+    sel, reg = idx[inside], reg[inside]
     rows, cols = np.divmod(sel, filt.shape[1])
-    starts = np.flatnonzero(np.r_[True, reg[1:] != reg[:-1]])
-    r0 = np.minimum.reduceat(rows, starts)
-    c0 = np.minimum.reduceat(cols, starts)
-    h = np.maximum.reduceat(rows, starts) - r0 + 1
-    w = np.maximum.reduceat(cols, starts) - c0 + 1
+    big = np.iinfo(np.intp).max
+    r0, c0 = np.full(len(split), big), np.full(len(split), big)
+    r1, c1 = np.full(len(split), -1), np.full(len(split), -1)
+    np.minimum.at(r0, reg, rows)
+    np.minimum.at(c0, reg, cols)
+    np.maximum.at(r1, reg, rows)
+    np.maximum.at(c1, reg, cols)
+    h, w = r1 - r0 + 1, c1 - c0 + 1
     # the boxes shelf-packed one empty pixel apart (a single row of boxes is mostly empty
     # when one region is tall); the watershed of each box does not depend on its place
     z = np.zeros_like(h)
-    side = max(int(np.ceil(np.sqrt(((h + 1) * (w + 1)).sum()))), int(w.max()) + 2)
-    origin, shape = _layout(np.column_stack([z, z, h, z, w]), 1, side)
-    oy, ox = origin[:, 0], origin[:, 1]
-    sr, sc = rows - r0[reg] + oy[reg], cols - c0[reg] + ox[reg]
-    strip = np.zeros(shape, np.float32)
+    origin, shape = _packed(np.column_stack([z, z, h, z, w]), 1)
+    # flat indices into the strip: one shift per region added to the pixels' own
+    sw = shape[1]
+    shift = (origin[:, 0] - r0) * sw + (origin[:, 1] - c0)
+    at = rows * sw + cols + shift[reg]
+    strip = np.zeros(shape[0] * sw)  # float64: what watershed works in
     mask = np.zeros(strip.shape, bool)
-    strip[sr, sc] = -fv[sel]
-    mask[sr, sc] = True
+    strip[at] = -np.take(fv, sel)
+    mask[at] = True
     seeds = np.zeros(strip.shape, np.int32)
-    sreg = np.searchsorted(split, seed_region)
-    seeds[pos[:, 0] - r0[sreg] + oy[sreg], pos[:, 1] - c0[sreg] + ox[sreg]] = np.arange(
-        1, len(pos) + 1
-    )
-    ws = watershed(strip, seeds, mask=mask)
+    seeds[pos[:, 0] * sw + pos[:, 1] + shift[ordinal[seed_region]]] = np.arange(1, len(pos) + 1)
+    ws = watershed(strip.reshape(shape), seeds.reshape(shape), mask=mask.reshape(shape))
     # the first (brightest) marker of a region keeps its label; the others get new ones
     first = np.r_[True, seed_region[1:] != seed_region[:-1]]
     new = np.zeros(len(pos) + 1, lab.dtype)
     new[1:] = seed_region
     new[1:][~first] = n + 1 + np.arange(int((~first).sum()))
-    lab[rows, cols] = new[ws[sr, sc]]
+    np.put(lab, sel, new[np.take(ws, at)])
     return n + int((~first).sum())
 
 
@@ -203,16 +206,18 @@ def _regions(
     peak : ndarray, shape (n,)
         Peak filtered value of each region.
     """
-    lab, n = ndi.label((filt > low) & (owner >= 0))
+    mask = filt > low
+    mask &= owner >= 0
+    lab, n = ndi.label(mask)
     if n == 0:
         return np.zeros(0, int), np.zeros(0, int), np.zeros(0, np.float32)
-    idx = np.flatnonzero(lab)
-    lab_idx = lab.ravel()[idx]
+    idx = np.flatnonzero(mask)  # a bool scan: several times faster than one of the labels
+    lab_idx = np.take(lab, idx)  # np.take: the fastest 1-D gather
     n_split = _split_merged(filt, lab, idx, lab_idx, n, high=high, size=split_size)
     if n_split != n:
-        lab_idx = lab.ravel()[idx]
+        lab_idx = np.take(lab, idx)
         n = n_split
-    fi = filt.ravel()[idx]
+    fi = np.take(filt, idx)
     peak = np.full(n + 1, -np.inf, np.float32)
     np.maximum.at(peak, lab_idx, fi)
     peak = peak[1:]
@@ -225,26 +230,59 @@ def _regions(
     return idx[sel], lab_idx[sel], peak[keep]
 
 
+def _child_sums(w: np.ndarray, coefs: list[np.ndarray]) -> list[np.ndarray]:
+    """``sum_k coef[k] * w[k]`` (p,) float64 for each (c,) coefficient vector of whole
+    numbers; plain row adds (no BLAS call: its threads would compete with the chunks')."""
+    out, seen = [], {}
+    for coef in coefs:
+        key = tuple(coef.tolist())
+        if key not in seen:
+            rows = np.flatnonzero(coef).tolist()
+            if not rows:
+                acc = np.zeros(w.shape[1])
+            elif len(rows) == len(coef) and (coef == 1).all():
+                acc = w.sum(axis=0)
+            else:
+                acc = w[rows[0]] * coef[rows[0]] if coef[rows[0]] != 1 else w[rows[0]].copy()
+                for k in rows[1:]:
+                    acc += w[k] if coef[k] == 1 else coef[k] * w[k]
+            seen[key] = acc
+        out.append(seen[key])
+    return out
+
+
 def _moments(
-    yy: np.ndarray,
-    xx: np.ndarray,
+    py: np.ndarray,
+    px: np.ndarray,
+    dys: np.ndarray,
+    dxs: np.ndarray,
     lab: np.ndarray,
-    w_centre: np.ndarray,
-    w_shape: np.ndarray,
+    w: np.ndarray,
+    core: np.ndarray,
     n: int,
 ) -> dict[str, np.ndarray]:
     """Weighted centre and second-moment ellipse of n regions, vectorised with bincount.
 
+    The pixels are the children ``(py[i] + dys[k], px[i] + dxs[k])`` of parent pixels i
+    (all children of a parent belong to its region); only the children with ``core[k, i]``
+    count. The sums are taken per parent first (the children's offsets are small whole
+    numbers: ``sum w (y0 + dy) = y0 sum w + sum w dy``, and so on) and then per region with
+    ``np.bincount`` over the parents, so the cost grows with the parents, not with their
+    children.
+
     Parameters
     ----------
-    yy, xx : ndarray, shape (p,)
-        Pixel coordinates.
+    py, px : ndarray of int, shape (p,)
+        Coordinates of each parent's first child (offsets 0, 0).
+    dys, dxs : ndarray of int, shape (c,)
+        Offsets of the children.
     lab : ndarray of int, shape (p,)
-        Region number 0..n-1 of each pixel.
-    w_centre : ndarray, shape (p,)
-        Weights of the centre (may be negative: unclipped residual).
-    w_shape : ndarray, shape (p,)
-        Non-negative weights of the second moments.
+        Region number 0..n-1 of each parent.
+    w : ndarray, shape (c, p)
+        Weight of each child (may be negative: unclipped residual). The centre uses
+        ``w``, the second moments ``max(w, 0)``.
+    core : ndarray of bool, shape (c, p)
+        Which children are measured.
     n : int
 
     Returns
@@ -252,25 +290,43 @@ def _moments(
     dict
         ``y``, ``x``; ``major``, ``minor`` (4 sqrt(eigenvalue), as skimage's
         ``axis_major_length``); ``orientation_deg`` (major axis, from +x towards +y, in
-        (-90, 90]). The centre falls back to the pixels' mean where the weights sum to <= 0.
+        (-90, 90]). The centre falls back to the mean of the core pixels where the
+        weights sum to <= 0.
     """
+    first = [np.ones_like(dys), dys, dxs]
+    second = first + [dys * dys, dxs * dxs, dys * dxs]
+    wc = np.multiply(w, core, dtype=np.float64)  # 0 outside the core
     # raw sums (no reference point): coordinates are < 1e5 px, float64 keeps ~1e-6 px
-    wc = w_centre.astype(np.float64)
-    sc = np.bincount(lab, wc, n)
+    y0, x0 = py.astype(np.float64), px.astype(np.float64)
+
+    def sums(wv: np.ndarray, coefs: list[np.ndarray]) -> list[np.ndarray]:
+        """Per region: sum w, sum w y, sum w x (and sum w y y, w x x, w x y)."""
+        rows = _child_sums(wv, coefs)
+        s, sy, sx = rows[0], rows[1], rows[2]
+        out = [s, y0 * s + sy, x0 * s + sx]
+        if len(rows) > 3:
+            out += [
+                y0 * (y0 * s + 2 * sy) + rows[3],
+                x0 * (x0 * s + 2 * sx) + rows[4],
+                y0 * (x0 * s + sx) + x0 * sy + rows[5],
+            ]
+        return [np.bincount(lab, v, n) for v in out]
+
+    sc, scy, scx = sums(wc, first)
     ok = sc > 0
     sc = np.where(ok, sc, 1.0)
-    cy, cx = np.bincount(lab, wc * yy, n) / sc, np.bincount(lab, wc * xx, n) / sc
+    cy, cx = scy / sc, scx / sc
     if not ok.all():
-        cnt = np.maximum(np.bincount(lab, minlength=n), 1)
-        cy = np.where(ok, cy, np.bincount(lab, yy, n) / cnt)
-        cx = np.where(ok, cx, np.bincount(lab, xx, n) / cnt)
-    ws = w_shape.astype(np.float64)
-    ss = np.maximum(np.bincount(lab, ws, n), 1e-12)
-    wy, wx = ws * yy, ws * xx
-    my, mx = np.bincount(lab, wy, n) / ss, np.bincount(lab, wx, n) / ss
-    cyy = np.bincount(lab, wy * yy, n) / ss - my**2
-    cxx = np.bincount(lab, wx * xx, n) / ss - mx**2
-    cxy = np.bincount(lab, wx * yy, n) / ss - mx * my
+        cnt, sy, sx = sums(core.astype(np.float64), first)
+        cnt = np.maximum(cnt, 1)
+        cy, cx = np.where(ok, cy, sy / cnt), np.where(ok, cx, sx / cnt)
+    wc = np.maximum(wc, 0, out=wc)
+    ss, sy, sx, syy, sxx, sxy = sums(wc, second)
+    ss = np.maximum(ss, 1e-12)
+    my, mx = sy / ss, sx / ss
+    cyy = syy / ss - my**2
+    cxx = sxx / ss - mx**2
+    cxy = sxy / ss - mx * my
     mean, diff = 0.5 * (cxx + cyy), np.sqrt((0.5 * (cxx - cyy)) ** 2 + cxy**2)
     ang = np.degrees(0.5 * np.arctan2(2 * cxy, cxx - cyy))
     return {
@@ -289,8 +345,9 @@ def _children(
     image bilinearly interpolated at their centres.
 
     Returns ``dy, dx`` (b * b,) offsets of the children within their binned pixel and
-    ``value`` (b * b, len(idx)). The interpolation reads the 8 neighbours of each binned
-    pixel (``idx`` lie inside the mosaic, away from its border).
+    ``value`` (b * b, len(idx)), float32. The interpolation reads the 8 neighbours of each
+    binned pixel (``idx`` lie inside the mosaic, away from its border); each neighbour is
+    gathered once and shared by the children next to it.
     """
     fv = filt.ravel()
     width = filt.shape[1]
@@ -298,22 +355,27 @@ def _children(
     off = (d + 0.5) / b - 0.5  # child centre in binned px, relative to its parent's
     a = np.abs(off).astype(np.float32)
     step = np.sign(off).astype(int)
-    f0 = fv[idx]
-    vals, dys, dxs = [], [], []
+    f0 = np.take(fv, idx)
+    near: dict[int, np.ndarray] = {}
+
+    def at(o: int) -> np.ndarray:
+        if o not in near:
+            near[o] = np.take(fv, idx + o)
+        return near[o]
+
+    vals = np.empty((b * b, len(idx)), np.float32)
     for iy in range(b):
         for ix in range(b):
             ay, ax, sy, sx = a[iy], a[ix], step[iy] * width, step[ix]
             v = (1 - ay) * (1 - ax) * f0
             if ay:
-                v = v + ay * (1 - ax) * fv[idx + sy]
+                v = v + ay * (1 - ax) * at(sy)
             if ax:
-                v = v + (1 - ay) * ax * fv[idx + sx]
+                v = v + (1 - ay) * ax * at(sx)
             if ay and ax:
-                v = v + ay * ax * fv[idx + sy + sx]
-            vals.append(v)
-            dys.append(iy)
-            dxs.append(ix)
-    return np.array(dys), np.array(dxs), np.stack(vals)
+                v = v + ay * ax * at(sy + sx)
+            vals[iy * b + ix] = v
+    return np.repeat(d, b), np.tile(d, b), vals
 
 
 def _measure_mosaic(
@@ -357,20 +419,19 @@ def _measure_mosaic(
         split_size=2 * int(round(sigma)) + 1,
     )
     n = len(peak)
-    crop_of_px = owner.ravel()[idx]
+    crop_of_px = np.take(owner, idx)
     my, mx = np.divmod(idx, canvas.shape[1])
-    hy = my - origin[crop_of_px, 0] + crops[crop_of_px, 1]
-    hx = mx - origin[crop_of_px, 1] + crops[crop_of_px, 3]
+    # mosaic -> image: one shift per crop, gathered per pixel from 1-D arrays
+    hy = my + (crops[:, 1] - origin[:, 0])[crop_of_px]
+    hx = mx + (crops[:, 3] - origin[:, 1])[crop_of_px]
     if b == 1:
-        core = (filt.ravel()[idx] > settings.CENTROID_FRACTION * peak[lab])[None]
+        val = np.take(filt, idx)[None]
         dys = dxs = np.zeros(1, int)
     else:
         dys, dxs, val = _children(filt, idx, b)
-        core = val > settings.CENTROID_FRACTION * peak[lab]
-    k, j = np.nonzero(core)
-    yy, xx = b * hy[j] + dys[k], b * hx[j] + dxs[k]
-    w = hot.residual(crops[crop_of_px[j], 0], yy, xx)
-    mom = _moments(yy.astype(np.float64), xx.astype(np.float64), lab[j], w, np.clip(w, 0, None), n)
+    core = val > settings.CENTROID_FRACTION * peak[lab]
+    w = hot.children(crops[:, 0][crop_of_px], hy, hx, dys, dxs)
+    mom = _moments(b * hy, b * hx, dys, dxs, lab, w, core, n)
     crop_of = np.zeros(n, int)
     crop_of[lab] = crop_of_px
     return {
@@ -378,7 +439,7 @@ def _measure_mosaic(
         "crop": crop_of,
         "x_px": mom["x"],
         "y_px": mom["y"],
-        "intensity": np.bincount(lab, canvas.ravel()[idx].astype(np.float64), n),
+        "intensity": np.bincount(lab, np.take(canvas, idx).astype(np.float64), n),
         "area_px": b * b * np.bincount(lab, minlength=n),
         "major_px": mom["major"],
         "minor_px": mom["minor"],
