@@ -4,8 +4,11 @@ frequencies, run-time and speed distributions, and co-moving-frame trajectories.
 Speed matters here (a run writes eight figures), so every figure is a
 :class:`matplotlib.figure.Figure` on its own Agg canvas (no pyplot, no global backend
 switch, no rcParams changes) with **fixed** axes positions: no constrained or tight layout
-pass (it took a quarter of the figure time and forced a second draw). Drawing is
-serialised by a module lock, so :func:`make_plots` may run in a worker thread (or process)
+pass (it took a quarter of the figure time and forced a second draw). The canvas, its
+text caches, the tick freezing (:func:`bacttrack._figures.freeze_ticks`, called once an
+axes's limits are final), the garbage-collector pause and the PNG writer are in
+:mod:`bacttrack._figures`; together they halve the CPU time with the same pixels. Drawing
+is serialised by a module lock, so :func:`make_plots` may run in a worker thread (or process)
 next to the table writers, and two plotting threads never touch matplotlib's shared font
 caches at once. Mode colours come from :data:`bacttrack._schema.MODE_COLORS` (re-exported
 here as :data:`MODE_COLORS`).
@@ -24,6 +27,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
+from . import _figures
+from ._figures import PNG_COMPRESS_LEVEL
 from ._io import atomic_path
 from ._schema import DEFAULT_FLOW, MODE_COLORS, PSI_MODES, ROW_MODES, SWIM_MODES, flow_normal
 from ._schema import mode_rgb as mode_rgb
@@ -60,8 +65,6 @@ FIGURES: tuple[str, ...] = (
 SUMMARY_FIGURES: tuple[str, ...] = ("modes", "alignment", "theta_hist")
 #: Resolution of the PNGs: 6.4 × 4 in → 768 × 480 px, legible in a browser and a report.
 DPI = 120
-#: zlib level of the PNGs: 3 costs little over 1 and keeps files near level 6's size.
-PNG_COMPRESS_LEVEL = 3
 
 # matplotlib is not thread-safe (shared font and text-layout caches): one figure at a time.
 _MPL_LOCK = threading.RLock()
@@ -75,11 +78,10 @@ def _new_figure(
 ) -> tuple[Figure, list[float] | None]:
     """A figure on its own Agg canvas; ``margins_in`` (left, bottom, right, top) in inches
     give the position of a single axes as a figure fraction (fixed: no layout engine)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(width_in, height_in), dpi=DPI, layout=None)
-    FigureCanvasAgg(fig)
+    _figures.new_canvas(fig)
     if margins_in is None:
         return fig, None
     return fig, _rect(width_in, height_in, *margins_in)
@@ -121,9 +123,12 @@ def save_figure(
     paths = []
     for fmt in formats:
         path = out_dir / f"{name}.{fmt}"
-        extra = {"pil_kwargs": {"compress_level": PNG_COMPRESS_LEVEL}} if fmt == "png" else {}
-        with _MPL_LOCK, atomic_path(path) as tmp:
-            fig.savefig(tmp, format=fmt, dpi=dpi, **extra)
+        with _MPL_LOCK, _figures.gc_paused(), atomic_path(path) as tmp:
+            if fmt == "png" and dpi == fig.dpi and hasattr(fig.canvas, "buffer_rgba"):
+                _figures.write_png(fig, tmp)  # half of Pillow's encoding time
+            else:
+                extra = {"pil_kwargs": {"compress_level": PNG_COMPRESS_LEVEL}}
+                fig.savefig(tmp, format=fmt, dpi=dpi, **(extra if fmt == "png" else {}))
         paths.append(path)
     return paths
 
@@ -131,20 +136,35 @@ def save_figure(
 # ------------------------------------------------------------------------------ helpers
 
 
-def _rows(table: pd.DataFrame | None, **eq) -> pd.DataFrame:
-    if table is None or len(table) == 0:
-        return pd.DataFrame()
+# numpy masks, not DataFrame filters: ~40 small look-ups per run cost ~1 ms each in pandas
+def _mask(table: pd.DataFrame, **eq) -> np.ndarray:
     sel = np.ones(len(table), dtype=bool)
     for k, v in eq.items():
         if k not in table.columns:
-            return table.iloc[:0]
-        sel &= (table[k] == v).to_numpy()
-    return table[sel]
+            return np.zeros(len(table), dtype=bool)
+        sel &= table[k].to_numpy() == v
+    return sel
+
+
+def _rows(table: pd.DataFrame | None, **eq) -> pd.DataFrame:
+    if table is None or len(table) == 0:
+        return pd.DataFrame()
+    return table.iloc[np.flatnonzero(_mask(table, **eq))]
+
+
+def _cols(table: pd.DataFrame | None, cols: Sequence[str], **eq) -> dict[str, np.ndarray]:
+    """The ``cols`` of the rows matching ``eq`` as arrays (empty where none match)."""
+    if table is None or len(table) == 0 or not all(c in table.columns for c in cols):
+        return {c: np.empty(0) for c in cols}
+    sel = _mask(table, **eq)
+    return {c: table[c].to_numpy()[sel] for c in cols}
 
 
 def _first(table: pd.DataFrame | None, col: str, **eq) -> float:
-    r = _rows(table, **eq)
-    return float(r[col].iloc[0]) if len(r) and col in r else float("nan")
+    if table is None or len(table) == 0 or col not in table.columns:
+        return float("nan")
+    hit = np.flatnonzero(_mask(table, **eq))
+    return float(table[col].to_numpy()[hit[0]]) if len(hit) else float("nan")
 
 
 def _mode_label(mode: str, n: float, unit: str) -> str:
@@ -163,13 +183,16 @@ def _n_summary(frames: pd.DataFrame, runs: pd.DataFrame) -> str:
 
 def _angle_axis(ax, symbol: str) -> None:
     ax.set_xlim(-180, 180)
-    ax.set_xticks(np.arange(-180, 181, 45))
+    _figures.set_ticks(ax.xaxis, np.arange(-180, 181, 45))
     ax.set_xlabel(f"{symbol} (deg) from flow direction")
     for lo, hi in ((-180, -135), (-45, 45), (135, 180)):
         ax.axvspan(lo, hi, color="0.93", zorder=0, lw=0)
 
 
 # ---------------------------------------------------------------------------- figures
+
+
+_HIST_COLUMNS = ("count", "bin_left_deg", "bin_right_deg", "density")
 
 
 def plot_angle_hist(hist: pd.DataFrame, alignment: pd.DataFrame, angle: str, title: str) -> Figure:
@@ -180,13 +203,13 @@ def plot_angle_hist(hist: pd.DataFrame, alignment: pd.DataFrame, angle: str, tit
     _angle_axis(ax, symbol)
     pool = SWIM_MODES if angle == "theta" else PSI_MODES
     for mode in (*pool, "all"):
-        h = _rows(hist, mode=mode)
-        if not len(h) or h["count"].sum() == 0:
+        h = _cols(hist, _HIST_COLUMNS, mode=mode)
+        if not h["count"].sum():
             continue
-        edges = np.append(h["bin_left_deg"].to_numpy(), h["bin_right_deg"].iloc[-1])
+        edges = np.append(h["bin_left_deg"], h["bin_right_deg"][-1])
         n = _first(alignment, "n_frames", mode=mode, angle=angle)
         ax.stairs(
-            h["density"].to_numpy(),
+            h["density"],
             edges,
             color=MODE_COLORS[mode],
             lw=2.4 if mode == "all" else 1.6,
@@ -198,6 +221,7 @@ def plot_angle_hist(hist: pd.DataFrame, alignment: pd.DataFrame, angle: str, tit
     ax.set_ylim(bottom=0)
     ax.legend(fontsize=8, loc="upper center", ncols=3, frameon=False)
     ax.set_title(title, fontsize=10, y=1.0)
+    _figures.freeze_ticks(ax)
     return fig
 
 
@@ -216,19 +240,19 @@ def plot_angle_polar(theta_hist: pd.DataFrame, psi_hist: pd.DataFrame, title: st
         ax.set_theta_direction(-1)
         pool = SWIM_MODES if angle == "theta" else PSI_MODES
         for mode in (*pool, "all"):
-            n = _polar_steps(ax, _rows(hist, mode=mode), mode)
+            n = _polar_steps(ax, _cols(hist, _HIST_COLUMNS, mode=mode), mode)
             if n:
                 counts.setdefault(mode, {})[angle] = n
         # few unlabelled density rings: every tick of a polar axes is costly to make
         ax.yaxis.set_major_locator(MaxNLocator(4))
         ax.yaxis.set_major_formatter(NullFormatter())
-        ax.xaxis.set_tick_params(labelsize=8)
         ax.set_title(
             "θ (motion)" if angle == "theta" else "ψ (body orientation P)",
             fontsize=10,
             pad=22,  # clear of the 0° label
             y=1.0,
         )
+        _figures.freeze_polar_ticks(ax, labelsize=8)
     if counts:  # one legend for both panels: a mode may have frames in θ only (wrapped)
         handles = [
             Line2D(
@@ -258,13 +282,13 @@ def plot_angle_polar(theta_hist: pd.DataFrame, psi_hist: pd.DataFrame, title: st
     return fig
 
 
-def _polar_steps(ax, h: pd.DataFrame, mode: str) -> int:
-    n = int(h["count"].sum()) if len(h) else 0
+def _polar_steps(ax, h: dict[str, np.ndarray], mode: str) -> int:
+    n = int(h["count"].sum())
     if not n:
         return 0
-    left = np.deg2rad(h["bin_left_deg"].to_numpy())
-    right = np.deg2rad(h["bin_right_deg"].to_numpy())
-    dens = h["density"].to_numpy()
+    left = np.deg2rad(h["bin_left_deg"].astype(float))
+    right = np.deg2rad(h["bin_right_deg"].astype(float))
+    dens = h["density"].astype(float)
     ang = np.ravel(np.column_stack([left, right]))
     rad = np.repeat(dens, 2)
     ax.plot(
@@ -314,10 +338,10 @@ def plot_alignment(alignment: pd.DataFrame, title: str) -> Figure:
             )
     ax.axhline(50, color="0.4", ls="--", lw=0.8)
     ax.text(-0.62, 51, "isotropic", fontsize=7, color="0.4", ha="left", va="bottom")
-    ax.set_xticks(x, ROW_MODES)
+    _figures.set_ticks(ax.xaxis, x, ROW_MODES)
     ax.set_xlim(-0.65, len(ROW_MODES) - 0.35)
     ax.set_ylim(0, 118)
-    ax.set_yticks(np.arange(0, 101, 20))
+    _figures.set_ticks(ax.yaxis, np.arange(0, 101, 20))
     ax.set_ylabel("aligned with flow (%)\n|angle| < 45° or > 135°")
     handles = [
         Patch(facecolor="0.55", edgecolor="white", label="θ (motion)"),
@@ -327,6 +351,7 @@ def plot_alignment(alignment: pd.DataFrame, title: str) -> Figure:
     ax.set_title(
         f"{title}\n(numbers: cells; error bars: 95 % cluster-bootstrap CI)", fontsize=10, y=1.0
     )
+    _figures.freeze_ticks(ax)
     return fig
 
 
@@ -352,12 +377,13 @@ def plot_modes(modes: pd.DataFrame, title: str) -> Figure:
     top = np.fmax(np.nan_to_num(pct), np.nan_to_num(hi))
     for xi, p, n in zip(x, top, m["n_runs"].fillna(0), strict=True):
         ax.text(xi, p + 1.5, f"{int(n)} runs", ha="center", va="bottom", fontsize=8)
-    ax.set_xticks(x, SWIM_MODES)
+    _figures.set_ticks(ax.xaxis, x, SWIM_MODES)
     ax.set_ylabel("share of runs (%)")
     ax.set_ylim(0, max(100.0, float(np.nanmax(np.append(hi, 0))) + 10))
     ratio = _first(modes, "cw_pull_wrap_ratio", mode="all")
     ratio_txt = f"CW pull/wrapped = {ratio:.2f}" if np.isfinite(ratio) else "CW ratio n/a"
     ax.set_title(f"{title}\n{ratio_txt}", fontsize=10, y=1.0)
+    _figures.freeze_ticks(ax)
     return fig
 
 
@@ -405,6 +431,8 @@ def plot_run_distribution(
     ax_b.set_ylabel(label)
     ax_b.set_title("box: quartiles, whiskers 1.5 IQR", fontsize=8, y=1.0)
     fig.suptitle(title, fontsize=10, y=0.985)
+    _figures.freeze_ticks(ax_h)
+    _figures.freeze_ticks(ax_b)
     return fig
 
 
@@ -472,14 +500,18 @@ def plot_trajectories(
     fig, rect = _new_figure(5.6, 5.6, (0.75, 0.55, 0.15, 0.55))
     ax = fig.add_axes(rect)
     counts = {}
-    by_run = {k: g for k, g in tracks.groupby("run_key", sort=False)} if len(tracks) else {}
+    # rows of one run are contiguous (comoving_tracks sorts them): slices, not groupby frames
+    key = tracks["run_key"].to_numpy()
+    xy = tracks[["dx_um", "dy_um"]].to_numpy(dtype=float)
+    cuts = np.flatnonzero(np.r_[True, key[1:] != key[:-1], True])
+    by_run = {key[i]: xy[i:j] for i, j in zip(cuts[:-1], cuts[1:], strict=True)} if len(key) else {}
     for mode in (*SWIM_MODES, "unknown"):
         first = tracks[tracks["mode"] == mode].drop_duplicates("run_key")
         keys = first.sort_values("n_frames", ascending=False, kind="stable")["run_key"]
         keys = keys.head(longest).tolist()
         counts[mode] = len(keys)
         if keys:  # one collection per mode: far fewer artists than a line per run
-            segs = [by_run[k][["dx_um", "dy_um"]].to_numpy(dtype=float) for k in keys]
+            segs = [by_run[k] for k in keys]
             ax.add_collection(LineCollection(segs, colors=MODE_COLORS[mode], lw=1.0, alpha=0.85))
     ax.scatter([0], [0], s=40, facecolor="white", edgecolor="k", zorder=5)
     _flow_arrow(ax, flow_dir)
@@ -512,6 +544,7 @@ def plot_trajectories(
         fontsize=10,
         y=1.0,  # a fixed title position: no tick-label bbox search at every draw
     )
+    _figures.freeze_ticks(ax)
     return fig
 
 
@@ -598,6 +631,10 @@ def make_plots(
 ) -> list[Path] | cf.Future:
     """Write the figures of one analysis to ``out_dir``.
 
+    Each figure is built and drawn in turn; its PNG is encoded and written on a second
+    thread meanwhile (zlib releases the GIL), and the cyclic garbage collector waits until
+    the last figure is done.
+
     Parameters
     ----------
     frames, runs : DataFrame
@@ -658,12 +695,27 @@ def make_plots(
             progress("no cells: no figures written")
         return []
     builders = _builders(frames, runs, tables or {}, flow_dir)
-    paths: list[Path] = []
-    for name in names:
-        with _MPL_LOCK:
-            fig = builders[name]()
-            paths += save_figure(fig, out_dir, name, formats, dpi=dpi)
-    return paths
+    done: list[Path | cf.Future] = []
+    # thousands of short-lived cycles: collect them afterwards; PNGs are encoded (zlib
+    # releases the GIL) and written on a second thread while the next figure is built
+    with _figures.gc_paused(), cf.ThreadPoolExecutor(1, "bacttrack-png") as encoder:
+        for name in names:
+            with _MPL_LOCK:
+                fig = builders[name]()
+                for fmt in formats:
+                    if fmt == "png" and dpi == fig.dpi:
+                        fig.canvas.draw()
+                        rgba = np.asarray(fig.canvas.buffer_rgba())  # this figure's own
+                        done.append(encoder.submit(_write_png, rgba, out_dir / f"{name}.png"))
+                    else:
+                        done += save_figure(fig, out_dir, name, (fmt,), dpi=dpi)
+        return [p.result() if isinstance(p, cf.Future) else p for p in done]
+
+
+def _write_png(rgba: np.ndarray, path: Path) -> Path:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(_figures.png_bytes(rgba, software=_figures.software()))
+    return path
 
 
 def plot_job(

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bacttrack import plots, stats
+from bacttrack import _figures, plots, stats
 from bacttrack.errors import ParameterError
 from bacttrack.params import StatsParams
 
@@ -246,3 +246,293 @@ def test_polar_legend_lists_modes_without_psi(demo):
     labels = [t.get_text() for t in legend.get_texts()]
     assert [lab.split()[0] for lab in labels] == ["push", "pull", "wrapped", "passive", "all"]
     assert "ψ –" in labels[2]
+
+
+# ------------------------------------------------------------- speed machinery (_figures)
+
+
+def _stock_pixels(build, monkeypatch) -> np.ndarray:
+    """The figure ``build()`` makes, drawn the plain matplotlib way: the stock Agg canvas
+    and renderer, matplotlib's own tick objects."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    with monkeypatch.context() as m:
+        m.setattr(_figures, "new_canvas", FigureCanvasAgg)
+        m.setattr(_figures, "freeze_ticks", lambda ax: None)
+        m.setattr(_figures, "freeze_polar_ticks", _stock_polar_ticks)
+        m.setattr(_figures, "set_ticks", _stock_set_ticks)
+        fig = build()
+        assert type(fig.canvas) is FigureCanvasAgg
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba()).copy()
+
+
+def _stock_set_ticks(axis, locs, labels=None):
+    axis.set_ticks(locs, labels)
+
+
+def _stock_polar_ticks(ax, *, labelsize=None):
+    if labelsize is not None:
+        ax.xaxis.set_tick_params(labelsize=labelsize)
+
+
+def test_fast_figures_have_the_stock_pixels(demo, monkeypatch):
+    """Cached glyphs, frozen ticks and fixed tick locators change nothing that is drawn:
+    every figure's pixels equal those of plain matplotlib (its own canvas and ticks)."""
+    frames, runs, tables = demo
+    _figures.clear_caches()
+    for name, build in plots._builders(frames, runs, tables, (0.0, 1.0)).items():
+        stock = _stock_pixels(build, monkeypatch)
+        for _ in range(2):  # the second time from warm caches
+            fig = build()
+            fig.canvas.draw()
+            fast = np.asarray(fig.canvas.buffer_rgba())
+            assert fast.shape == stock.shape, name
+            assert np.array_equal(fast, stock), (name, np.count_nonzero(fast != stock))
+
+
+@pytest.mark.skipif(
+    not _figures.renderer_class().supports_fast_text,
+    reason="matplotlib before 3.11: the stock text path is used",
+)
+def test_cached_text_path_is_taken_and_reused(demo):
+    """The fast text path must really run (a silent fallback would pass the pixel test):
+    a figure fills the glyph cache, and the same figure again adds nothing to it."""
+    import matplotlib
+
+    if not matplotlib.__version__.startswith(_figures.VERIFIED_MATPLOTLIB):
+        pytest.skip(f"cached text path is for matplotlib {_figures.VERIFIED_MATPLOTLIB}x")
+    _, _, tables = demo
+    _figures.clear_caches()
+    fig = plots.plot_modes(tables["modes"], "t")
+    fig.canvas.draw()
+    assert _figures._fast_text
+    n_glyphs, n_extents = len(_figures._glyphs), len(_figures._extents)
+    assert n_glyphs > 20 and n_extents > 5
+    fig = plots.plot_modes(tables["modes"], "t")
+    fig.canvas.draw()
+    assert (len(_figures._glyphs), len(_figures._extents)) == (n_glyphs, n_extents)
+
+
+def test_frozen_ticks_are_the_locator_ticks_inside_the_limits():
+    """freeze_ticks draws the locator's ticks within the view limits with the formatter's
+    labels, leaves the data limits alone, and skips an axis with tick_params set."""
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+
+    fig = Figure(figsize=(4, 3), dpi=100)
+    _figures.new_canvas(fig)
+    ax = fig.add_axes([0.2, 0.2, 0.7, 0.7])
+    ax.plot([0.3, 7.7], [-1.0, 42.0])
+    ax.tick_params(axis="y", labelsize=6)
+    lim = ax.get_xlim(), ax.get_ylim()
+    _figures.freeze_ticks(ax)
+    assert (ax.get_xlim(), ax.get_ylim()) == lim
+    # x: 0.3 - margin .. 7.7 + margin; AutoLocator steps of 1 or 2 within it
+    texts = [t.get_text() for t in ax.texts]
+    assert texts and all(float(t) == int(float(t)) for t in texts)
+    values = [float(t) for t in texts]
+    assert values == sorted(values) and min(values) >= lim[0][0] and max(values) <= lim[0][1]
+    assert type(ax.xaxis.get_major_locator()).__name__ == "NullLocator"
+    assert type(ax.yaxis.get_major_locator()).__name__ != "NullLocator"  # tick_params set
+    (marks,) = [a for a in ax.get_children() if isinstance(a, Line2D) and a.get_marker() == 3]
+    assert np.allclose(marks.get_xdata(), values)  # 3: TICKDOWN, the x axis's tick marks
+
+
+def test_set_ticks_gives_fixed_positions_and_labels():
+    from matplotlib.figure import Figure
+
+    fig = Figure()
+    _figures.new_canvas(fig)
+    ax = fig.add_subplot()
+    ax.set_xlim(-1, 5)
+    _figures.set_ticks(ax.xaxis, [0, 2, 4], ["a", "b", "c"])
+    assert ax.get_xlim() == (-1, 5)
+    assert list(ax.get_xticks()) == [0, 2, 4]
+    fig.canvas.draw()
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["a", "b", "c"]
+
+
+def test_png_bytes_round_trip_and_errors(tmp_path):
+    from PIL import Image
+
+    rng = np.random.default_rng(1)
+    rgba = rng.integers(0, 256, (7, 5, 4), dtype=np.uint8)  # odd sizes: no stride luck
+    data = _figures.png_bytes(rgba, compress_level=1, software="bacttrack test")
+    path = tmp_path / "x.png"
+    path.write_bytes(data)
+    with Image.open(path) as im:
+        assert im.size == (5, 7) and im.mode == "RGBA"
+        assert im.info.get("Software") == "bacttrack test"
+        assert np.array_equal(np.asarray(im), rgba)
+    with pytest.raises(ValueError, match="rgba"):
+        _figures.png_bytes(rgba[..., :3])
+
+
+def test_saved_png_is_the_drawn_canvas_at_the_figure_size(demo, tmp_path):
+    """save_figure's own PNG writer: 6.4 × 4 in at 120 dpi is 768 × 480 px, and the file
+    holds exactly the canvas pixels; another dpi goes through savefig and scales."""
+    _, _, tables = demo
+    fig = plots.plot_angle_hist(tables["theta_hist"], tables["alignment"], "theta", "t")
+    (path,) = plots.save_figure(fig, tmp_path, "h")
+    img = np.asarray(Image_open(path))
+    assert img.shape == (480, 768, 4)
+    assert np.array_equal(img, np.asarray(fig.canvas.buffer_rgba()))
+    (small,) = plots.save_figure(fig, tmp_path, "h100", dpi=100)
+    assert np.asarray(Image_open(small)).shape[:2] == (400, 640)
+
+
+def Image_open(path):  # noqa: N802 - PIL's name, read fully so that the file is closed
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return im.copy()
+
+
+def test_gc_paused_nests_and_restores():
+    import gc
+    import threading
+
+    assert gc.isenabled()
+    with _figures.gc_paused():
+        assert not gc.isenabled()
+        with _figures.gc_paused():
+            assert not gc.isenabled()
+        assert not gc.isenabled()  # the outer block still holds it
+    assert gc.isenabled()
+    # two threads overlapping: on until both are out, then back on
+    inside, release = threading.Event(), threading.Event()
+
+    def hold():
+        with _figures.gc_paused():
+            inside.set()
+            release.wait(5)
+
+    t = threading.Thread(target=hold)
+    t.start()
+    inside.wait(5)
+    with _figures.gc_paused():
+        pass
+    assert not gc.isenabled()  # the thread's block is still open
+    release.set()
+    t.join(5)
+    assert gc.isenabled()
+    gc.disable()
+    try:  # a collector the caller turned off stays off
+        with _figures.gc_paused():
+            pass
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
+
+
+def test_frozen_polar_ticks_label_every_45_degrees_and_keep_labelled_radii():
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import NullFormatter
+
+    fig = Figure()
+    _figures.new_canvas(fig)
+    ax = fig.add_subplot(1, 2, 1, projection="polar")
+    ax.plot(np.linspace(0, 2 * np.pi, 50), np.full(50, 3.0))
+    ax.yaxis.set_major_formatter(NullFormatter())
+    _figures.freeze_polar_ticks(ax, labelsize=8)
+    assert [t.get_text() for t in ax.texts] == [f"{d}°" for d in range(0, 360, 45)]
+    assert {t.get_fontsize() for t in ax.texts} == {8}
+    assert len(ax.xaxis.get_major_locator()()) == 0  # no tick objects at draw
+    # a polar axes with radius labels is not frozen: they would be lost
+    other = fig.add_subplot(1, 2, 2, projection="polar")
+    other.plot([0, 1], [1, 2])
+    _figures.freeze_polar_ticks(other)
+    assert not other.texts and len(other.xaxis.get_major_locator()()) == 8
+
+
+def test_make_plots_background_png_writer_gives_save_figure_bytes(demo, tmp_path):
+    """make_plots encodes on a second thread; its files equal save_figure's of the same
+    figures, byte for byte, and an encoding error reaches the caller."""
+    frames, runs, tables = demo
+    paths = plots.make_plots(frames, runs, tables, tmp_path / "m", which=["modes", "alignment"])
+    assert [p.name for p in paths] == ["modes.png", "alignment.png"]
+    (direct,) = plots.save_figure(
+        plots.plot_modes(tables["modes"], plots._n_summary(frames, runs)), tmp_path / "d", "modes"
+    )
+    assert paths[0].read_bytes() == direct.read_bytes()
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(_figures, "png_bytes", lambda *a, **k: 1 / 0)
+        with pytest.raises(ZeroDivisionError):
+            plots.make_plots(frames, runs, tables, tmp_path / "e", which="modes")
+    assert not list((tmp_path / "e").iterdir())  # no file, no staging leftovers
+
+
+def test_text_caches_follow_the_font_rcparams():
+    """The caches outlive a figure: a string measured under one sans-serif font must be
+    measured again when rcParams name another (the FontProperties are the same)."""
+    import matplotlib as mpl
+    from matplotlib.backends.backend_agg import RendererAgg
+    from matplotlib.font_manager import FontProperties
+
+    def extents(renderer_cls):
+        return renderer_cls(100, 100, 100).get_text_width_height_descent(
+            "iiii mmmm", FontProperties(size=10), False
+        )
+
+    widths = []
+    for font in ("DejaVu Sans", "DejaVu Sans Mono"):
+        with mpl.rc_context({"font.family": "sans-serif", "font.sans-serif": [font]}):
+            cached = extents(_figures.renderer_class())
+            assert np.allclose(cached, extents(RendererAgg)), font
+            widths.append(cached[0])
+    assert widths[0] != widths[1]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["no runs", "push only", "one cell"])
+def test_fast_figures_have_the_stock_pixels_on_sparse_data(case, monkeypatch):
+    """As test_fast_figures_have_the_stock_pixels where axes are empty or nearly so (the
+    frozen ticks then come from default or single-value limits)."""
+    frames, runs = demo_data(n_cells=6, seed=2)
+    if case == "no runs":
+        frames = frames.assign(run_id=pd.array([pd.NA] * len(frames), dtype="Int64"))
+        runs = runs.iloc[:0]
+    elif case == "push only":
+        frames, runs = frames[frames["mode"] == "push"], runs[runs["mode"] == "push"]
+    else:
+        frames, runs = frames[frames["cell_id"] == 0], runs[runs["cell_id"] == 0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # e.g. bootstrap on one cell
+        tables = stats.compute_stats(frames, runs, params=StatsParams(n_bootstrap=20))
+        for name, build in plots._builders(frames, runs, tables, (0.0, 1.0)).items():
+            stock = _stock_pixels(build, monkeypatch)
+            fig = build()
+            fig.canvas.draw()
+            assert np.array_equal(np.asarray(fig.canvas.buffer_rgba()), stock), (case, name)
+
+
+def test_text_cache_keeps_each_dpi_apart():
+    """A string laid out at one dpi must not lend its pixel positions to another dpi."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    def pixels(dpi, canvas):
+        fig = Figure(figsize=(2, 1), dpi=dpi)
+        canvas(fig)
+        fig.text(0.1, 0.4, "0.2 push (n=42)", fontsize=10)
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba()).copy()
+
+    _figures.clear_caches()
+    pixels(100, _figures.new_canvas)
+    assert np.array_equal(pixels(120, _figures.new_canvas), pixels(120, FigureCanvasAgg))
+
+
+def test_freeze_ticks_leaves_shared_and_log_axes_to_matplotlib():
+    from matplotlib.figure import Figure
+
+    fig = Figure()
+    _figures.new_canvas(fig)
+    left, right = fig.subplots(1, 2, sharey=True)
+    left.plot([0, 1], [0, 1])
+    right.semilogx([1, 10], [0, 1])
+    for ax in (left, right):
+        _figures.freeze_ticks(ax)
+    kinds = [type(a.get_major_locator()).__name__ for a in (left.xaxis, left.yaxis, right.xaxis)]
+    assert kinds == ["NullLocator", "AutoLocator", "LogLocator"]
