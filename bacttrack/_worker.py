@@ -33,19 +33,23 @@ __all__ = ["Worker"]
 
 #: seconds a finished parent waits for the worker to exit before killing it
 EXIT_WAIT_S = 2.0
+#: the byte the worker writes once its imports are done
+READY = b"R"
 
 
 class Worker:
     """One worker interpreter; :meth:`submit` a job, then :meth:`result`, then the next."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, figures_only: bool = False) -> None:
         self._proc: subprocess.Popen | None = None
         self._sender: threading.Thread | None = None
         self._send_error: BaseException | None = None
         self._used = False
+        self._ready = False
+        args = ["--figures"] if figures_only else []
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "bacttrack._worker"],
+                [sys.executable, "-m", "bacttrack._worker", *args],
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.DEVNULL,
@@ -57,6 +61,20 @@ class Worker:
     def alive(self) -> bool:
         """Started and not exited."""
         return self._proc is not None and self._proc.poll() is None
+
+    def ready(self, timeout_s: float = 0.0) -> bool:
+        """Whether the worker has finished its imports (waiting at most ``timeout_s``)."""
+        if self._ready or not self.alive:
+            return self._ready and self.alive
+        import select
+
+        try:
+            readable, _, _ = select.select([self._proc.stdout], [], [], timeout_s)
+            if readable:
+                self._ready = self._proc.stdout.read(1) == READY
+        except (OSError, ValueError):
+            self._ready = False
+        return self._ready
 
     def submit(self, kind: str, *args: Any, **kwargs: Any) -> bool:
         """Send a job without waiting for it; False when the worker is gone or busy."""
@@ -84,7 +102,9 @@ class Worker:
         if self._proc is None or self._sender is None:
             return None
         try:
-            answer = pickle.load(self._proc.stdout)
+            if not self._ready:  # the ready byte comes first
+                self._ready = self._proc.stdout.read(1) == READY
+            answer = pickle.load(self._proc.stdout) if self._ready else None
         except Exception:
             answer = None
         self._sender.join()
@@ -168,8 +188,12 @@ def _warm_figures() -> None:
     fig.savefig(io.BytesIO(), format="png")
 
 
-def _warm() -> threading.Thread:
-    """Import the tracking code now, the figures' on a thread (needed later)."""
+def _warm(figures_only: bool) -> threading.Thread | None:
+    """Import the tracking code now, the figures' on a thread (needed later); or, for a
+    worker that only draws, the figures' code now."""
+    if figures_only:
+        _warm_figures()
+        return None
     from . import detect, link, pipeline  # noqa: F401
 
     def figures() -> None:
@@ -186,10 +210,12 @@ def _warm() -> threading.Thread:
 def main() -> int:
     """The worker: warm up, then answer pickled jobs from stdin until it closes."""
     try:
-        warming = _warm()
+        warming = _warm("--figures" in sys.argv[1:])
     except Exception:
         warming = None  # the jobs will fail and say so
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
+    stdout.write(READY)
+    stdout.flush()
     while True:
         try:
             kind, args, kwargs = pickle.load(stdin)

@@ -117,8 +117,10 @@ def detect_and_link(
     link: bool = True,
     progress: Callable[[int, int], None] | None = None,
     threads: int | None = None,
+    after_detect: Callable[[], None] | None = None,
 ) -> tuple[pd.DataFrame, pd.DataFrame | None, dict[str, float]]:
-    """Detect one channel (on ``threads`` threads) and (unless ``link=False``) link it.
+    """Detect one channel (on ``threads`` threads) and (unless ``link=False``) link it;
+    ``after_detect`` is called between the two.
 
     Returns detections, tracks (None when not linked) and stage times.
     """
@@ -135,6 +137,8 @@ def detect_and_link(
         progress=progress,
         threads=threads,
     )
+    if after_detect is not None:
+        after_detect()
     if not link:
         return det, None, timer.seconds
     trk = timer("link", link_channel, det, params=link_params, fps=fps, drift_um_s=drift_um_s)
@@ -153,11 +157,12 @@ def track_channels(
 ) -> tuple[dict, dict, dict[str, float]]:
     """Detect and link every channel present, the two channels in parallel.
 
-    The channels run side by side in threads, or, given a ``worker``
-    (:class:`bacttrack._worker.Worker`) and the :func:`open_input` keywords ``reopen``,
-    the green one in the worker's interpreter (no shared GIL). Either way each channel
-    gets its share of ``params.stack.threads`` and the tables are the same; a worker that
-    fails leaves its channel to this process.
+    The channels run side by side in threads, or, given the run's ``worker``
+    (:class:`WorkerSlot`) with a started worker and the :func:`open_input` keywords
+    ``reopen``, the green one of a large recording in the worker's interpreter (no shared
+    GIL). Either way each channel gets its share of ``params.stack.threads`` and the
+    tables are the same; a worker that fails leaves its channel to this process. A slot
+    waiting to start its figure worker starts it when the first channel is detected.
 
     Returns ``(detections, tracks, timings)`` keyed by ``"red"`` / ``"green"``.
     """
@@ -179,10 +184,13 @@ def track_channels(
     kw["threads"] = max(1, cores // len(jobs))
     remote = None
     big = recording.n_frames * int(np.prod(recording.red.shape[1:])) >= OFFLOAD_MIN_PIXEL_FRAMES
-    if worker is not None and reopen is not None and "green" in jobs and big:
+    helper = worker.worker if worker is not None else None
+    if helper is not None and reopen is not None and "green" in jobs and big:
         job = {**kw, "threads": max(1, cores - cores // 2), "detect_params": params.detect_green}
-        if worker.submit("track", reopen, "green", **job):
+        if helper.submit("track", reopen, "green", **job):
             remote = jobs.pop("green")
+    if worker is not None:
+        kw["after_detect"] = worker.start_late
     with ThreadPoolExecutor(max_workers=min(len(jobs), cores)) as pool:
         futures = {
             ch: pool.submit(
@@ -196,7 +204,7 @@ def track_channels(
         }
         results = {ch: f.result() for ch, f in futures.items()}
     if remote is not None:
-        got = worker.result()
+        got = helper.result()
         if got is None:  # the worker failed: track the channel here
             stack, dp = remote
             results["green"] = detect_and_link(stack, detect_params=dp, **{**kw, "threads": cores})
@@ -314,9 +322,8 @@ def analyse(
     drift : bacttrack.drift.Drift, optional
         Flow drift; None means no drift data (nothing subtracted).
     worker, reopen : optional
-        A started :class:`bacttrack._worker.Worker` and the :func:`open_input` keywords
-        that reopen ``recording`` there: the green channel is then tracked in the worker
-        (see :func:`track_channels`).
+        The run's :class:`WorkerSlot` and the :func:`open_input` keywords that reopen
+        ``recording`` in its worker (see :func:`track_channels`).
     """
     from .angles import add_angles
     from .drift import Drift
@@ -578,39 +585,84 @@ def _timed_plots(args: tuple, kw: dict[str, Any]) -> tuple[list, float]:
     return make_plots(*args, **kw), time.perf_counter() - t0
 
 
-#: Cores from which a run starts its worker interpreter. Its imports (pandas, scipy,
-#: trackpy, matplotlib: ~2 s of CPU, measured on the 2-core development machine) compete
-#: with detection for the cores; from 4 cores on they run on cores detection leaves idle.
+#: Cores from which a run starts its worker interpreter at once, for the green channel of
+#: a large recording and the figures. Its imports (pandas, scipy, trackpy, matplotlib: ~2 s
+#: of CPU, measured on the 2-core development machine) would compete with detection on
+#: fewer cores; there a figure-only worker starts once the first channel is detected, so
+#: that its imports (~0.8 s) run beside the single-threaded linking.
 WORKER_MIN_CORES = 4
 #: Pixel-frames per channel from which the green channel is tracked in the worker: its
 #: detection then takes several seconds, far more than the worker's ~1 s start.
 OFFLOAD_MIN_PIXEL_FRAMES = 100_000_000
+#: Seconds the figures wait for a late worker still importing before drawing here.
+LATE_WORKER_WAIT_S = 0.2
 
 
-def start_worker(plots: str, threads: int | None) -> Any:
-    """A started :class:`bacttrack._worker.Worker` when this run has at least
-    :data:`WORKER_MIN_CORES` cores (``threads``; None: every core), else None;
-    ``BACTTRACK_WORKER=0`` turns it off.
+class WorkerSlot:
+    """The run's worker interpreter (:class:`bacttrack._worker.Worker`), if any.
 
-    It tracks the green channel of a large recording (:data:`OFFLOAD_MIN_PIXEL_FRAMES`)
-    beside the parent's red, and draws the figures (unless ``plots`` is "none") beside
-    the table writes."""
-    n = threads if threads is not None else (os.cpu_count() or 1)
-    if n < WORKER_MIN_CORES or os.environ.get("BACTTRACK_WORKER", "1") == "0":
+    With at least :data:`WORKER_MIN_CORES` cores (``threads``; None: every core) it starts
+    at once; with 2-3 cores and figures to draw, at :meth:`start_late` (when the first
+    channel is detected); otherwise never. ``BACTTRACK_WORKER=0`` turns it off.
+    """
+
+    def __init__(self, plots: str, threads: int | None) -> None:
+        n = threads if threads is not None else (os.cpu_count() or 1)
+        self.worker: Any = None
+        self._late = False
+        self._lock = threading.Lock()
+        if n < 2 or os.environ.get("BACTTRACK_WORKER", "1") == "0":
+            return
+        if n >= WORKER_MIN_CORES:
+            self.worker = self._start(figures_only=False)
+        elif plots != "none":
+            self._late = True
+
+    @staticmethod
+    def _start(*, figures_only: bool) -> Any:
+        from ._worker import Worker
+
+        worker = Worker(figures_only=figures_only)
+        return worker if worker.alive else None
+
+    def start_late(self) -> None:
+        """Start the figure-only worker now, if this run has one waiting (thread-safe)."""
+        with self._lock:
+            if self._late and self.worker is None:
+                self._late = False
+                self.worker = self._start(figures_only=True)
+
+    @property
+    def draws_figures(self) -> bool:
+        """A worker is (or will be) there to draw the figures."""
+        return self.worker is not None or self._late
+
+    def for_figures(self) -> Any:
+        """The worker when it is ready to draw (else None, and it is stopped)."""
+        if self.worker is None:
+            return None
+        if self.worker.ready(LATE_WORKER_WAIT_S):
+            return self.worker
+        self.close()
         return None
-    from ._worker import Worker
 
-    worker = Worker()
-    return worker if worker.alive else None
+    def close(self) -> None:
+        worker, self.worker, self._late = self.worker, None, False
+        if worker is not None:
+            worker.close()
+
+
+def start_worker(plots: str, threads: int | None) -> WorkerSlot:
+    """The :class:`WorkerSlot` of a run with these ``plots`` and ``threads``."""
+    return WorkerSlot(plots, threads)
 
 
 @contextlib.contextmanager
-def _closing(worker: Any):
+def _closing(slot: WorkerSlot):
     try:
-        yield worker
+        yield slot
     finally:
-        if worker is not None:
-            worker.close()
+        slot.close()
 
 
 def run_inputs(
@@ -672,9 +724,10 @@ def run_recording(
         output_dir(out_dir, inputs=reads, command="run") as tmp,
         _closing(start_worker(which, params.stack.threads)) as worker,
     ):
-        # the worker imports what it needs itself; without one, prefetch matplotlib here
+        # a worker imports what it needs itself; without one, prefetch matplotlib here
         mpl = ("matplotlib.figure", "matplotlib.backends.backend_agg")
-        prefetch_imports(("trackpy", *(mpl if which != "none" and worker is None else ())))
+        later = mpl if which != "none" and not worker.draws_figures else ()
+        prefetch_imports(("trackpy", *later))
         timer = Timer()
         recording = timer("open", open_input, path, red=red, green=green, params=params.stack)
         for note in recording.notices:
@@ -715,7 +768,7 @@ def run_recording(
             summary=summary,
             plots=which,
             plot_formats=plot_formats,
-            figure_worker=worker,
+            figure_worker=worker.for_figures() if which != "none" else None,
             defer_figures=report,
         )
         if report:

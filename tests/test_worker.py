@@ -74,10 +74,43 @@ def test_worker_gives_the_same_outputs(stack, alone, tmp_path, monkeypatch):
     assert "figures" in (tmp_path / "out" / "report.html").read_text()
 
 
-def test_few_cores_start_no_worker(monkeypatch):
-    assert pipeline.start_worker("all", pipeline.WORKER_MIN_CORES - 1) is None
+def test_late_worker_on_two_cores_draws_the_figures(stack, alone, tmp_path, monkeypatch):
+    """On 2-3 cores a figure-only worker starts once a channel is detected (this small
+    recording is linked before the worker's imports end: wait for them here)."""
+    monkeypatch.setattr(pipeline, "LATE_WORKER_WAIT_S", 60.0)
+    jobs = _spy(monkeypatch)
+    two = PipelineParams.from_dict({"stack": {"threads": 2}})
+    pipeline.run_recording(stack, tmp_path / "out", params=two)
+    assert jobs == ["plots"]
+    assert _outputs(tmp_path / "out") == alone
+
+
+def test_a_late_worker_not_ready_leaves_the_figures_here(stack, alone, tmp_path, monkeypatch):
+    monkeypatch.setattr(pipeline, "LATE_WORKER_WAIT_S", 0.0)
+    jobs = _spy(monkeypatch)
+    slow = _worker.Worker.ready
+    monkeypatch.setattr(_worker.Worker, "ready", lambda self, t=0.0: False and slow(self, t))
+    two = PipelineParams.from_dict({"stack": {"threads": 2}})
+    pipeline.run_recording(stack, tmp_path / "out", params=two)
+    assert jobs == []
+    assert _outputs(tmp_path / "out") == alone
+
+
+def test_which_runs_get_a_worker(monkeypatch):
+    slot = pipeline.start_worker("all", 1)
+    assert slot.worker is None and not slot.draws_figures
+    slot = pipeline.start_worker("none", 2)  # nothing to draw, too few cores to track
+    assert slot.worker is None and not slot.draws_figures
+    slot = pipeline.start_worker("all", 2)
+    assert slot.worker is None and slot.draws_figures  # waits for the first detection
+    slot.start_late()
+    try:
+        assert slot.worker is not None and slot.worker.ready(30.0)
+    finally:
+        slot.close()
+    assert slot.worker is None
     monkeypatch.setenv("BACTTRACK_WORKER", "0")
-    assert pipeline.start_worker("all", 8) is None
+    assert not pipeline.start_worker("all", 8).draws_figures
 
 
 @pytest.mark.slow

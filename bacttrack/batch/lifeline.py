@@ -71,6 +71,9 @@ def worker_init(parent_pid: int, death_signal: bool) -> None:
     """
     global PARENT_PID
     PARENT_PID = parent_pid
+    # the pool's processes already share the cores: no run starts its own worker
+    # interpreter (bacttrack.pipeline.WorkerSlot), whose imports would only add CPU
+    os.environ["BACTTRACK_WORKER"] = "0"
     if death_signal:
         set_parent_death_signal()
     exit_if_orphaned()  # the batch died before the guards were up
