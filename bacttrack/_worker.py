@@ -16,8 +16,9 @@ A plain subprocess rather than :mod:`multiprocessing`: ``spawn`` and ``forkserve
 the parent's ``__main__`` in the child, which breaks a user's script without an
 ``if __name__ == "__main__"`` guard, and ``fork`` copies a process with live threads. The
 child reads only its stdin and the recording, and writes only the figures and its answers;
-when the parent dies its stdin closes and it exits. Any failure to start, to compute or to
-answer makes the caller do the job itself (:meth:`Worker.result` returns None).
+when the parent dies it exits within :data:`PARENT_POLL_S`, even in the middle of a job.
+Any failure to start, to compute or to answer makes the caller do the job itself
+(:meth:`Worker.result` returns None).
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ __all__ = ["Worker"]
 EXIT_WAIT_S = 2.0
 #: the byte the worker writes once its imports are done
 READY = b"R"
+#: seconds between the worker's checks that its parent still lives
+PARENT_POLL_S = 0.2
 
 
 class Worker:
@@ -46,7 +49,10 @@ class Worker:
         self._send_error: BaseException | None = None
         self._used = False
         self._ready = False
-        args = ["--figures"] if figures_only else []
+        import os
+
+        # the parent's pid on the command line: it may be gone before the child asks
+        args = ["--parent", str(os.getpid()), *(["--figures"] if figures_only else [])]
         try:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "bacttrack._worker", *args],
@@ -207,8 +213,28 @@ def _warm(figures_only: bool) -> threading.Thread | None:
     return thread
 
 
+def _exit_with_parent(parent_pid: int, period_s: float = PARENT_POLL_S) -> None:
+    """Leave at once (mid-job too) when the parent is gone: its folder is not ours."""
+    import os
+
+    def watch() -> None:
+        while True:
+            time.sleep(period_s)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="bacttrack-parent-watch", daemon=True).start()
+
+
 def main() -> int:
     """The worker: warm up, then answer pickled jobs from stdin until it closes."""
+    import os
+
+    argv = sys.argv[1:]
+    parent = int(argv[argv.index("--parent") + 1]) if "--parent" in argv else os.getppid()
+    if os.getppid() != parent:
+        return 1  # the parent is already gone
+    _exit_with_parent(parent)
     try:
         warming = _warm("--figures" in sys.argv[1:])
     except Exception:

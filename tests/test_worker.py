@@ -5,6 +5,8 @@ from __future__ import annotations
 import subprocess
 import sys
 import textwrap
+import time
+from pathlib import Path
 
 import pytest
 
@@ -164,3 +166,76 @@ def test_script_without_main_guard_runs_once(stack, tmp_path):
     assert res.returncode == 0, res.stderr
     assert marker.read_text() == "x"
     assert sum(1 for _ in (tmp_path / "out" / "plots").glob("*.png")) == 8
+
+
+def _children(pid):
+    """PIDs of the live processes whose parent is ``pid`` and that run the worker."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ")
+        except OSError:
+            continue
+        fields = stat.rsplit(")", 1)[1].split()
+        if int(fields[1]) == pid and b"bacttrack._worker" in cmd:
+            found.append(int(d.name))
+    return found
+
+
+def _alive(pid):
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+def test_worker_dies_with_a_killed_run(stack, tmp_path):
+    """SIGKILL of `bacttrack run` leaves no worker running (it polls its parent)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bacttrack.cli", "run", str(stack), "--out",
+         str(tmp_path / "out"), "--threads", "4", "-q"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    workers = []
+    deadline = time.monotonic() + 30
+    while not workers and time.monotonic() < deadline and proc.poll() is None:
+        workers = _children(proc.pid)
+        time.sleep(0.02)
+    proc.kill()
+    proc.wait()
+    assert workers, "the run started no worker"
+    deadline = time.monotonic() + 5
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(_alive(w) for w in workers)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+def test_parent_watch_ends_a_busy_worker():
+    """A worker in the middle of a long job (here: a sleep) exits when its parent dies."""
+    child = (
+        "import os, sys, time; from bacttrack._worker import _exit_with_parent; "
+        "_exit_with_parent(int(sys.argv[1]), 0.05); print('watching', flush=True); "
+        "time.sleep(60)"
+    )
+    parent = (
+        "import os, subprocess, sys, time; "
+        f"p = subprocess.Popen([sys.executable, '-c', {child!r}, str(os.getpid())], "
+        "stdout=subprocess.PIPE, text=True); p.stdout.readline(); "
+        "print(p.pid, flush=True); time.sleep(60)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", parent], stdout=subprocess.PIPE, text=True)
+    worker = int(proc.stdout.readline())
+    assert _alive(worker)
+    proc.kill()
+    proc.wait()
+    deadline = time.monotonic() + 5
+    while _alive(worker) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(worker)
