@@ -23,6 +23,7 @@ Any failure to start, to compute or to answer makes the caller do the job itself
 
 from __future__ import annotations
 
+import os
 import pickle
 import subprocess
 import sys
@@ -49,8 +50,6 @@ class Worker:
         self._send_error: BaseException | None = None
         self._used = False
         self._ready = False
-        import os
-
         # the parent's pid on the command line: it may be gone before the child asks
         args = ["--parent", str(os.getpid()), *(["--figures"] if figures_only else [])]
         try:
@@ -215,7 +214,6 @@ def _warm(figures_only: bool) -> threading.Thread | None:
 
 def _exit_with_parent(parent_pid: int, period_s: float = PARENT_POLL_S) -> None:
     """Leave at once (mid-job too) when the parent is gone: its folder is not ours."""
-    import os
 
     def watch() -> None:
         while True:
@@ -228,8 +226,6 @@ def _exit_with_parent(parent_pid: int, period_s: float = PARENT_POLL_S) -> None:
 
 def main() -> int:
     """The worker: warm up, then answer pickled jobs from stdin until it closes."""
-    import os
-
     argv = sys.argv[1:]
     parent = int(argv[argv.index("--parent") + 1]) if "--parent" in argv else os.getppid()
     if os.getppid() != parent:

@@ -507,9 +507,8 @@ def carry_bundle(
         Rows to leave unpaired whatever their neighbours (e.g. merged bodies).
     """
     fx = paired["flag_x_um"].to_numpy(float).copy()
-    found = np.isfinite(fx)
-    has = found
-    if found.all() or has.sum() < 2:
+    has = np.isfinite(fx)
+    if has.all() or has.sum() < 2:
         return paired
     fy = paired["flag_y_um"].to_numpy(float).copy()
     bx, by = paired["x_um"].to_numpy(float), paired["y_um"].to_numpy(float)
@@ -524,8 +523,9 @@ def carry_bundle(
     ok &= np.hypot(qx - px[b], qy - py[b]) <= agree_um
     interp = paired["flag_interpolated"].to_numpy(bool).copy()
     for i, j in zip(a[ok], b[ok], strict=True):
-        rows = np.arange(i + 1, j)
-        rows = rows[~found[rows] if held is None else ~found[rows] & ~held[rows]]
+        rows = np.arange(i + 1, j)  # unpaired: i and j are consecutive pairs
+        if held is not None:
+            rows = rows[~held[rows]]
         w = (frame[rows] - frame[i]) / (frame[j] - frame[i])
         ax, ay = _rotate(px[i], py[i], _axis_turn(ori[rows], ori[i]))
         cx, cy = _rotate(px[j], py[j], _axis_turn(ori[rows], ori[j]))

@@ -90,8 +90,7 @@ def test_late_worker_on_two_cores_draws_the_figures(stack, alone, tmp_path, monk
 def test_a_late_worker_not_ready_leaves_the_figures_here(stack, alone, tmp_path, monkeypatch):
     monkeypatch.setattr(pipeline, "LATE_WORKER_WAIT_S", 0.0)
     jobs = _spy(monkeypatch)
-    slow = _worker.Worker.ready
-    monkeypatch.setattr(_worker.Worker, "ready", lambda self, t=0.0: False and slow(self, t))
+    monkeypatch.setattr(_worker.Worker, "ready", lambda self, timeout_s=0.0: False)
     two = PipelineParams.from_dict({"stack": {"threads": 2}})
     pipeline.run_recording(stack, tmp_path / "out", params=two)
     assert jobs == []
