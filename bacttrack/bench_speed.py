@@ -295,7 +295,11 @@ def import_times(modules: tuple[str, ...] = RUN_IMPORTS, *, top: int = 8) -> dic
             cumulative[name] = max(cumulative.get(name, 0.0), int(m.group(1)) / 1e6)
     # -X importtime slows imports; the plain figure is timed without it
     plain = spawn([sys.executable, "-c", code])
-    tp_code = "import time; t = time.perf_counter(); import trackpy; print(time.perf_counter() - t)"
+    # as the pipeline imports it: scipy.stats deferred (bacttrack._imports)
+    tp_code = (
+        "import time; t = time.perf_counter(); from bacttrack._imports import import_trackpy; "
+        "import_trackpy(); print(time.perf_counter() - t)"
+    )
     trackpy_s = float(spawn([sys.executable, "-c", tp_code])["stdout"].strip().splitlines()[-1])
     python_s = spawn([sys.executable, "-c", "pass"])["wall_s"]
     largest = sorted(cumulative.items(), key=lambda kv: -kv[1])[:top]

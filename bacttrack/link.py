@@ -34,9 +34,8 @@ import threading
 
 import numpy as np
 import pandas as pd
-import trackpy
-from trackpy.linking import SubnetOversizeException
 
+from ._imports import import_trackpy
 from .detect import DETECTION_COLUMNS
 from .errors import InputError
 from .gaps import _line, _look, _mismatch, _seg, _unlike, bridge_merges, close_gaps_lap
@@ -51,6 +50,8 @@ TRACK_COLUMNS = ["track_id", "frame", "x_um", "y_um", "x_px", "y_px", "intensity
 ADAPTIVE_STEP = 0.9
 ADAPTIVE_STOP_FRACTION = 0.05
 
+trackpy = import_trackpy()
+SubnetOversizeException = trackpy.linking.SubnetOversizeException
 trackpy.quiet()
 
 

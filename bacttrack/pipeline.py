@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from . import __version__
+from ._imports import import_trackpy
 from ._io import output_dir, sha256_file, write_csv, write_json
 from ._schema import FRAME_COLUMNS, MODES, RUN_COLUMNS, TRACK_COLUMNS
 from .errors import InputError, warn
@@ -81,7 +82,10 @@ def prefetch_imports(modules: tuple[str, ...] = ("trackpy",)) -> threading.Threa
     def load() -> None:
         for name in modules:
             with contextlib.suppress(Exception):  # the stage's own import reports it
-                importlib.import_module(name)
+                if name == "trackpy":
+                    import_trackpy()
+                else:
+                    importlib.import_module(name)
 
     thread = threading.Thread(target=load, name="bacttrack-prefetch", daemon=True)
     thread.start()
