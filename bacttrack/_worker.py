@@ -258,4 +258,9 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    # every job's files are committed and its answer flushed before the next read, so
+    # nothing is left to do: skip the interpreter's teardown (0.3 s with matplotlib)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -10,8 +10,6 @@ from __future__ import annotations
 import contextlib
 import importlib
 import os
-import platform
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -23,12 +21,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import __version__
 from ._imports import import_trackpy
-from ._io import output_dir, sha256_file, write_csv, write_json
+from ._io import output_dir, write_csv, write_json
 from ._schema import FRAME_COLUMNS, MODES, RUN_COLUMNS, TRACK_COLUMNS
 from .errors import InputError, warn
 from .params import PipelineParams, StackParams
+from .provenance import hash_inputs, provenance
 
 Progress = Callable[[str], None]
 
@@ -445,30 +443,6 @@ def _order(df: pd.DataFrame, first: list[str], fps: float | None) -> pd.DataFram
 # --------------------------------------------------------------------------- outputs
 
 
-def provenance(recording: Any, params: PipelineParams) -> dict[str, Any]:
-    """Inputs, their hashes, versions and every parameter used."""
-    inputs = [
-        {"path": str(Path(p).resolve()), "sha256": sha256_file(p)} for p in recording.paths
-    ]  # each file read once
-    return {
-        "bacttrack_version": __version__,
-        "python": platform.python_version(),
-        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-        "inputs": inputs,
-        "input": inputs[0]["path"],
-        "sha256": inputs[0]["sha256"],
-        "pixel_size_um": recording.pixel_size_um,
-        "pixel_size_source": recording.pixel_size_source,
-        "fps": recording.fps,
-        "fps_source": recording.fps_source,
-        "n_frames": recording.n_frames,
-        "shape_yx": list(recording.shape),
-        "channels": ["red"] + (["green"] if recording.green is not None else []),
-        "split_shift_px": getattr(recording, "split_shift_px", None),
-        "parameters": {k: v for k, v in params.to_dict().items()},
-    }
-
-
 def counts(result: Analysis) -> dict[str, Any]:
     runs = result.runs
     per_mode = runs["mode"].value_counts().to_dict() if len(runs) else {}
@@ -734,6 +708,7 @@ def run_recording(
         prefetch_imports(("trackpy", *later))
         timer = Timer()
         recording = timer("open", open_input, path, red=red, green=green, params=params.stack)
+        hashes = hash_inputs(recording.paths)
         for note in recording.notices:
             progress(note)
         if drift is None and drift_source is not None:
@@ -757,7 +732,7 @@ def run_recording(
         if not len(result.frames):
             warn(f"{path or red}: no cells found: empty tables written, no plots")
         summary = {
-            **provenance(recording, params),
+            **provenance(recording, params, hashes=hashes()),
             "drift": drift_summary(result),
             "skipped_stages": result.skipped,
             "counts": counts(result),
