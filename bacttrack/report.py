@@ -41,6 +41,9 @@ CROP_ZOOM = 2
 JPEG_QUALITY = 80
 #: Frames sampled for the display range (percentiles, as the overlay movie does).
 CONTRAST_SAMPLE_FRAMES = 20
+#: Pixels at most taken from each sampled frame (a regular grid: every 2nd pixel of a 512²
+#: frame, every 6th of 1024 x 2048); more only slows the percentiles.
+CONTRAST_SAMPLE_PIXELS = 65536
 CONTRAST_PERCENTILES = (80.0, 99.9)
 
 _esc = html.escape
@@ -218,9 +221,10 @@ def read_crops(recording: Any, cells: list[_Cell], *, pixel_size_um: float, size
     for i, t in enumerate(order):
         red = np.asarray(recording.red[t])
         green = np.asarray(green_stack[t]) if green_stack is not None else np.zeros_like(red)
-        if i in sample_at:  # every 2nd pixel is plenty for percentiles
-            samples[0].append(red[::2, ::2].astype(np.float32).ravel())
-            samples[1].append(green[::2, ::2].astype(np.float32).ravel())
+        if i in sample_at:
+            k = max(2, int(np.ceil(np.sqrt(red.size / CONTRAST_SAMPLE_PIXELS))))
+            samples[0].append(red[::k, ::k].astype(np.float32).ravel())
+            samples[1].append(green[::k, ::k].astype(np.float32).ravel())
         for cell, j in needed[t]:
             row0, col0 = cell.origin[j]
             cell.crops[j] = (crop(red, row0, col0, size_px), crop(green, row0, col0, size_px))

@@ -42,8 +42,12 @@ def test_crowded_frames_get_the_full_pass_and_the_others_the_crops(crowded, monk
     frames, px = crowded
     params = DetectParams.green(chunk_frames=64)
     cover = _coverage(frames, params, px, monkeypatch)
-    dense = cover >= settings.DENSE_CROP_FRACTION
-    assert 0 < dense.sum() < N_FRAMES  # the scene mixes crowded and sparser frames
+    # a threshold between this scene's coverages, so that it mixes crowded and sparser
+    # frames whatever the default
+    threshold = float(np.median(cover))
+    monkeypatch.setattr(settings, "DENSE_CROP_FRACTION", threshold)
+    dense = cover >= threshold
+    assert 0 < dense.sum() < N_FRAMES
     got = detect_channel(frames, params=params, pixel_size_um=px, threads=1)
     full = detect_channel(
         frames, params=DetectParams.green(chunk_frames=64, tile_skip=False), pixel_size_um=px

@@ -35,6 +35,8 @@ MATCHED_FILTER = "gauss"
 # few hundred MB per channel whatever the frame size
 CHUNK_PIXELS = 1 << 22
 # A frame whose tile-skip crops (with their margins) cover at least this fraction of it is
-# processed whole: the overlapping crops of a crowded frame cost more than the frame
-# itself (160 cells in 512 x 512 px: crops of 1.2-1.6 frames). None: always the crops.
-DENSE_CROP_FRACTION = 1.0
+# processed whole: packing, filtering and sorting out overlapping crops costs more than
+# the frame itself past about half of it (2 x 512² x 300, one thread: 40 cells 2.3 -> 1.9
+# s, 150 cells 4.0 -> 3.5 s against 1.0; 1024 x 2048, 80 cells: unchanged, no frame is
+# that full). None: always the crops.
+DENSE_CROP_FRACTION = 0.6
