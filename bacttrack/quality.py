@@ -28,7 +28,10 @@ Chosen from the validation suite's 16 conditions (:mod:`bacttrack.synth.conditio
   1-4 % in the sparse-to-ordinary strict conditions, 5 % with touching cells, 7 % at 60
   and 11 % at 120 cells per 512² -> ``MAX_INTERPOLATED_FRACTION`` = 0.12.
 
-Re-derive them when the suite's scenes or the detector change.
+Re-derive them when the suite's scenes or the detector change. Checked again for 0.2.0.dev1
+(``detect.settings.SPLIT_DEPTH`` 0.85; 512² x 200 frames, seed 0): strict conditions
+paired 0.86-0.95, fragments <= 2.4 per 1000, ambiguous <= 2.4 %, interpolated 1.4-7.2 %
+(10.7 % at 120 cells per 512², 15 % at 150, which warns): inside every range.
 """
 
 from __future__ import annotations

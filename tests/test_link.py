@@ -83,7 +83,11 @@ synth = pytest.importorskip("bacttrack.synth")
 def test_synth_identity_switches():
     """<= 1 swap (a track continuing on another cell) per 1000 cell-frames, 20 cells in
     512 x 512; fragmentation (a cell's track broken and resumed under a new id) is
-    printed and bounded separately, as it loses an identity without giving a wrong one."""
+    printed and bounded separately, as it loses an identity without giving a wrong one.
+
+    Scored as the validation suite scores identity (``persistent=True``: a match holds
+    while it stays within 1 µm): matching afresh in every frame counts the matcher's own
+    flips between overlapping cells (three cells meet here at frames 245-253) as swaps."""
     from bacttrack.evaluate import identity_switches
 
     rec = synth.draw_recording(n_cells=20, shape=(512, 512), n_frames=300, seed=5)
@@ -91,7 +95,7 @@ def test_synth_identity_switches():
         rec.stack[:, 0], params=DetectParams.red(), pixel_size_um=rec.pixel_size_um
     )
     trk = link_channel(det, params=LinkParams(), fps=rec.fps, drift_um_s=None)
-    s = identity_switches(trk, rec.frames)
+    s = identity_switches(trk, rec.frames, persistent=True)
     print(
         f"\nsynth identity: {s['swaps']} swaps, {s['fragments']} fragmentations in "
         f"{s['cell_frames']} cell-frames ({s['swaps_per_1000']:.2f} and "

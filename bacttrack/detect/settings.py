@@ -18,9 +18,13 @@ COARSE_THRESHOLD_FRACTION = 0.85
 # Centre and shape use the pixels of a region above this fraction of its filtered peak.
 CENTROID_FRACTION = 0.25
 # Two maxima of one region are distinct objects when the filtered profile between them
-# dips below this fraction of the lower peak (two bundles 2 µm apart dip to ~0.5; the
-# lobes of one rotating helix, smoothed by the matched filter, hardly dip at all).
-SPLIT_DEPTH = 0.75
+# dips below this fraction of the lower peak (two bundles 2 µm apart dip to ~0.5, closer
+# ones less; the lobes of one rotating helix, smoothed by the matched filter, hardly dip
+# at all). 0.85 against 0.75 on the validation suite (seed 0, 13 strict conditions):
+# paired 0.936 -> 0.946, identity changes 1.66 -> 1.44 per 1000, body recall +0.2
+# points; over-splitting stays rare (20 cells, 300 frames: 4 of 4313 cell-frames with
+# two green detections within 1.2 µm, 2 before; none in red).
+SPLIT_DEPTH = 0.85
 # Frames (of the sample) whose residual is filtered to measure the filtered noise.
 NOISE_FRAMES = 3
 # Largest mosaic (pixels) filtered at once; bounds memory of the full pass.
