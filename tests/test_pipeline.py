@@ -78,8 +78,9 @@ def still_more(tmp_path_factory):
 def test_modes_without_flow(still, still_more):
     """The bars hold on average over three scenes (seeds 11, 13, 17): one scene's hundred
     runs move a figure by its luck. With the detector's split depth 0.85 seed 11 alone
-    gives own bundle 0.988 and spurious boundaries 0.118 (0.991 and 0.100 at 0.75), while
-    six other scenes of this kind (seeds 13-31) gain on both."""
+    gives own bundle 0.988 and spurious boundaries 0.118 (0.991 and 0.100 at 0.75); over
+    seven scenes of this kind (seeds 11, 13, 17, 19, 23, 29, 31) every figure's mean is
+    the same or better than at 0.75."""
     scores = [_scores(rec, result) for rec, result in [still, *still_more]]
 
     def mean(key: str) -> float:
