@@ -713,25 +713,49 @@ def _csv_column(col: pd.Series) -> list[str] | None:
     return out
 
 
-def csv_text(df: pd.DataFrame) -> str:
-    """The text of ``df.to_csv(index=False, float_format=CSV_FLOAT_FORMAT)``, built column
-    by column (3x faster than pandas' writer on the run's tables); any column dtype it
-    does not handle, and tables of one column, go to pandas whole."""
-    flat = df.shape[1] > 1 and df.columns.is_unique and not isinstance(df.columns, pd.MultiIndex)
-    columns = [_csv_column(df[c]) for c in df.columns] if flat else [None]
+#: Rows formatted at once: the strings of a chunk (about 50 bytes per cell) stay small
+#: whatever the table's length.
+CSV_CHUNK_ROWS = 50_000
+
+
+def _flat(df: pd.DataFrame) -> bool:
+    return df.shape[1] > 1 and df.columns.is_unique and not isinstance(df.columns, pd.MultiIndex)
+
+
+def _csv_rows(df: pd.DataFrame) -> str:
+    """The data lines of ``df`` (no header) as pandas writes them; by pandas itself where a
+    column's dtype or values are not ones this writer handles (the same bytes: every cell
+    is formatted on its own)."""
+    columns = [_csv_column(df[c]) for c in df.columns] if _flat(df) else [None]
     if any(c is None for c in columns):
-        return df.to_csv(index=False, float_format=CSV_FLOAT_FORMAT)
+        return df.to_csv(index=False, header=False, float_format=CSV_FLOAT_FORMAT)
     nl = os.linesep
-    header = ",".join(_csv_field(str(c)) for c in df.columns)
-    rows = [",".join(r) for r in zip(*columns, strict=True)]
-    return nl.join([header, *rows]) + nl
+    return "".join(",".join(r) + nl for r in zip(*columns, strict=True))
+
+
+def csv_chunks(df: pd.DataFrame, *, rows: int = CSV_CHUNK_ROWS) -> Iterator[str]:
+    """The text of ``df.to_csv(index=False, float_format=CSV_FLOAT_FORMAT)`` in pieces of
+    up to ``rows`` lines, built column by column (3x faster than pandas' writer on the
+    run's tables)."""
+    if not _flat(df):
+        yield df.to_csv(index=False, float_format=CSV_FLOAT_FORMAT)
+        return
+    yield ",".join(_csv_field(str(c)) for c in df.columns) + os.linesep
+    for start in range(0, len(df), rows):
+        yield _csv_rows(df.iloc[start : start + rows])
+
+
+def csv_text(df: pd.DataFrame) -> str:
+    """The whole text of :func:`csv_chunks`."""
+    return "".join(csv_chunks(df))
 
 
 def write_csv(df: pd.DataFrame, path: str | os.PathLike) -> None:
     """Write a table atomically (no index column, empty cells for NaN)."""
     with atomic_path(path) as tmp:
         with open(tmp, "w", encoding="utf-8", newline="") as fh:
-            fh.write(csv_text(df))
+            for part in csv_chunks(df):
+                fh.write(part)
 
 
 def _json_default(obj: Any) -> Any:

@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bacttrack._io import CSV_FLOAT_FORMAT, csv_text, write_csv
+from bacttrack._io import CSV_FLOAT_FORMAT, csv_chunks, csv_text, write_csv
 
 
 def _pandas(df: pd.DataFrame) -> str:
@@ -55,3 +55,14 @@ def test_write_csv_writes_the_same_bytes(tmp_path):
     df = pd.DataFrame({"cell_id": [0, 1], "x_um": [1.23456789, np.nan], "mode": ["push", None]})
     write_csv(df, tmp_path / "t.csv")
     assert (tmp_path / "t.csv").read_bytes() == _pandas(df).encode()
+
+
+def test_chunks_join_to_pandas_text_also_when_one_chunk_falls_back():
+    rng = np.random.default_rng(5)
+    n = 50
+    note = np.array(["a", "b,c", 'd"e'] * 17, dtype=object)[:n]
+    note[23] = 2.5  # one chunk's object column holds a float: that chunk goes to pandas
+    df = pd.DataFrame({"x": rng.standard_normal(n), "note": note, "i": np.arange(n)})
+    parts = list(csv_chunks(df, rows=7))
+    assert len(parts) == 1 + 8  # the header, then ceil(50 / 7) chunks
+    assert "".join(parts) == _pandas(df)
