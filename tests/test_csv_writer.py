@@ -4,7 +4,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bacttrack._io import CSV_FLOAT_FORMAT, csv_chunks, csv_text, write_csv
+from bacttrack._csv import CSV_FLOAT_FORMAT, csv_chunks, csv_text
+from bacttrack._io import write_csv
 
 
 def _pandas(df: pd.DataFrame) -> str:
