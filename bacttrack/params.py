@@ -459,7 +459,11 @@ class RunParams(_Params):
     # turn over +-(velocity_window_frames - 1) // 2 frames (2 for the default 5)
     turn_guard_frames: int = 2
     min_label_frames: int = 5  # a label change must persist this long to split a run
-    max_gap_frames: int = 2  # a longer gap in the track ends the run
+    max_gap_frames: int = 2  # a longer gap in the track ends the run ...
+    # ... unless it is at most this long and the runs either side agree in label and
+    # direction (runs.bridge_gaps); 0 turns bridging off
+    max_bridge_frames: int = 20
+    min_labelled_frames: int = 3  # a run with fewer labelled frames stays unknown
     min_run_frames: int = 3
 
     def validate(self) -> None:
@@ -468,6 +472,8 @@ class RunParams(_Params):
         _check(self.turn_guard_frames >= 0, "turn_guard_frames", "must be >= 0")
         _check(self.min_label_frames >= 1, "min_label_frames", "must be >= 1")
         _check(self.max_gap_frames >= 0, "max_gap_frames", "must be >= 0")
+        _check(self.max_bridge_frames >= 0, "max_bridge_frames", "must be >= 0")
+        _check(self.min_labelled_frames >= 1, "min_labelled_frames", "must be >= 1")
         _check(self.min_run_frames >= 1, "min_run_frames", "must be >= 1")
 
 

@@ -13,9 +13,10 @@ A cell's rows (sorted by frame) are cut into runs *before* any run's mode is dec
    ``min(2, W)`` usable velocities (finite and not labelled ``passive``: a passive cell's
    direction is noise). Where the angle between the two means exceeds
    ``reversal_angle_deg``, consecutive such frames form one turn, and the run is cut at the
-   frame of that stretch where the change ``|mean_after - mean_before|`` is largest. (The
-   angle itself saturates at 180° over the whole window of a reversal, so its maximum is
-   ill-defined; the velocity change peaks at the turning frame.)
+   middle of the frames of that stretch where the change ``|mean_after - mean_before|`` is
+   within 90 % of its largest value. (The angle itself saturates at 180° over the whole
+   window of a reversal, so its maximum is ill-defined; the change of a clean kink is flat
+   over ``2 * G + 1`` frames centred on the turning frame, so its first maximum cuts early.)
 3. **Persistent label changes**: the per-frame labels other than ``unknown`` are run-length
    encoded and smoothed: repeatedly, the shortest block shorter than ``min_label_frames``
    takes the label of its longer neighbour (the earlier one on ties) and merges with it,
@@ -25,8 +26,13 @@ A cell's rows (sorted by frame) are cut into runs *before* any run's mode is dec
    ``turn_window_frames`` frames of a turn cut is dropped (the turn cut locates the same
    event, e.g. a reversal that turns a pusher into a puller).
 
+A gap cut is undone where the cell was only lost for a while: two runs either side of a
+gap of at most ``max_bridge_frames`` frames, with the same label and mean velocities within
+``reversal_angle_deg`` of each other, are one run (:func:`bridge_gaps`).
+
 Each run is then labelled with the majority of its frames' labels other than ``unknown``
-(ties go to the first of push, pull, wrapped, passive; ``unknown`` if it has none);
+(ties go to the first of push, pull, wrapped, passive; ``unknown`` if it has fewer than
+``min_labelled_frames`` such frames: one paired frame at a run's edge is no evidence);
 ``mode_agreement`` is the fraction of its observed frames whose per-frame mode equals the run
 label. ``n_frames = end_frame - start_frame + 1`` (frames spanned, including short gaps;
 ``n_observed`` counts the rows), ``duration_s = n_frames / fps``, ``speed_um_s`` is the mean
@@ -44,6 +50,7 @@ from ._schema import RUN_TABLE_COLUMNS as RUN_COLUMNS
 from .params import RunParams
 
 _UNKNOWN = MODES.index("unknown")
+PLATEAU_FRACTION = 0.9
 _PASSIVE = MODES.index("passive")
 
 
@@ -103,8 +110,14 @@ def turn_cuts(
     new_stretch = cand & ~np.r_[False, cand[:-1] & (seg[1:] == seg[:-1])]
     stretch = np.cumsum(new_stretch)
     rows = np.flatnonzero(cand)
-    best = pd.Series(change[rows], index=rows).groupby(stretch[rows]).idxmax()
-    return np.sort(best.to_numpy(np.int64))
+    # a clean kink gives a plateau of 2 * guard + 1 rows of equal change centred on the
+    # turning frame: cut at the middle of the rows within PLATEAU_FRACTION of the maximum
+    st = stretch[rows]
+    top = pd.Series(change[rows]).groupby(st).transform("max").to_numpy()
+    near = rows[change[rows] >= PLATEAU_FRACTION * top]
+    g_near = pd.Series(near).groupby(stretch[near])
+    mid = ((g_near.min() + g_near.max()) // 2).to_numpy(np.int64)
+    return np.sort(mid)
 
 
 def smooth_blocks(labels: np.ndarray, min_len: int) -> np.ndarray:
@@ -182,6 +195,77 @@ def _drop_near(cuts: np.ndarray, turns: np.ndarray, seg: np.ndarray, frame: np.n
     return cuts[np.minimum(lo, hi) > w]
 
 
+def _at(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
+    out = np.zeros(n, dtype=bool)
+    out[a] = True
+    out[b] = True
+    return out
+
+
+def _mean_vector(vx: np.ndarray, vy: np.ndarray) -> np.ndarray | None:
+    ok = np.isfinite(vx) & np.isfinite(vy)
+    return np.array([vx[ok].mean(), vy[ok].mean()]) if ok.any() else None
+
+
+def bridge_gaps(
+    run: np.ndarray,
+    frame: np.ndarray,
+    run_mode: np.ndarray,
+    vx: np.ndarray,
+    vy: np.ndarray,
+    gap_start: np.ndarray,
+    *,
+    params: RunParams,
+) -> np.ndarray:
+    """Rows where a gap cut is undone: the runs either side are one run seen twice.
+
+    A detector loses a cell for a few frames (out of focus, a crossing) far more often
+    than a cell switches mode and back while unseen, so a gap of at most
+    ``max_bridge_frames`` between two runs of the same label (not ``unknown``) whose mean
+    velocities over ``turn_window_frames`` rows either side differ by no more than
+    ``reversal_angle_deg`` does not end the run.
+
+    Parameters
+    ----------
+    run : numpy.ndarray
+        Run code per row (rows sorted by cell, frame; codes consecutive).
+    frame : numpy.ndarray
+        Frame per row.
+    run_mode : numpy.ndarray
+        Label per run code.
+    vx, vy : numpy.ndarray
+        Relative velocity per row.
+    gap_start : numpy.ndarray
+        Bool per row: the row starts a run only because of a gap before it.
+    params : RunParams
+        ``max_bridge_frames``, ``turn_window_frames``, ``reversal_angle_deg``.
+
+    Returns
+    -------
+    numpy.ndarray
+        Row positions whose run start is undone.
+    """
+    rows = np.flatnonzero(gap_start)
+    if params.max_bridge_frames <= params.max_gap_frames or len(rows) == 0:
+        return np.empty(0, dtype=np.int64)
+    rows = rows[frame[rows] - frame[rows - 1] - 1 <= params.max_bridge_frames]
+    a, b = run_mode[run[rows - 1]], run_mode[run[rows]]
+    rows = rows[(a == b) & (a != "unknown")]
+    w = params.turn_window_frames
+    keep = []
+    for i in rows:
+        lo = max(i - w, int(np.searchsorted(run, run[i - 1])))
+        hi = min(i + w, int(np.searchsorted(run, run[i], side="right")))
+        before, after = _mean_vector(vx[lo:i], vy[lo:i]), _mean_vector(vx[i:hi], vy[i:hi])
+        if before is None or after is None:
+            continue
+        cross = before[0] * after[1] - before[1] * after[0]
+        angle = np.degrees(abs(np.arctan2(cross, before @ after)))
+        if angle <= params.reversal_angle_deg:
+            keep.append(i)
+    return np.asarray(keep, dtype=np.int64)
+
+
 def _run_table(
     run: np.ndarray,
     cell: np.ndarray,
@@ -190,12 +274,13 @@ def _run_table(
     speed: np.ndarray,
     *,
     fps: float,
+    min_known: int = 1,
 ) -> pd.DataFrame:
     n_runs = int(run.max()) + 1
     counts = np.zeros((n_runs, len(MODES)), dtype=np.int64)
     np.add.at(counts, (run, codes), 1)
     known = counts[:, :_UNKNOWN]
-    label = np.where(known.sum(axis=1) > 0, np.argmax(known, axis=1), _UNKNOWN)
+    label = np.where(known.sum(axis=1) >= min_known, np.argmax(known, axis=1), _UNKNOWN)
     n_obs = counts.sum(axis=1)
     good = np.isfinite(speed)
     sp_sum = np.bincount(run, weights=np.where(good, speed, 0.0), minlength=n_runs)
@@ -283,8 +368,23 @@ def split_runs(
     is_start[turns] = True
     is_start[labels] = True
     run = np.cumsum(is_start) - 1
+    runs = _run_table(run, cell, frame, codes, speed, fps=fps, min_known=params.min_labelled_frames)
 
-    runs = _run_table(run, cell, frame, codes, speed, fps=fps)
+    bridged = bridge_gaps(
+        run,
+        frame,
+        runs["mode"].to_numpy(),
+        vx,
+        vy,
+        gap & ~new_cell & ~_at(turns, labels, len(run)),
+        params=params,
+    )
+    if len(bridged):
+        is_start[bridged] = False
+        run = np.cumsum(is_start) - 1
+        runs = _run_table(
+            run, cell, frame, codes, speed, fps=fps, min_known=params.min_labelled_frames
+        )
     keep = (runs["n_frames"] >= params.min_run_frames).to_numpy()
     new_id = np.full(len(runs), -1, dtype=np.int64)
     new_id[keep] = np.arange(int(keep.sum()))

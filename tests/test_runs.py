@@ -143,15 +143,62 @@ def test_unknown_stretch_does_not_split():
 
 
 def test_gap_splitting():
-    frames = np.r_[np.arange(0, 100), np.arange(110, 200)]
+    frames = np.r_[np.arange(0, 100), np.arange(130, 200)]  # 30 missing: longer than a bridge
     _, runs = split_runs(labelled(["push"] * len(frames), frames=frames), fps=FPS, params=PARAMS)
-    assert starts(runs) == [0, 110]
+    assert starts(runs) == [0, 130]
     assert runs.end_frame.tolist() == [99, 199]
+    no_bridge = RunParams(max_bridge_frames=0)
+    frames = np.r_[np.arange(0, 100), np.arange(110, 200)]
+    _, runs = split_runs(labelled(["push"] * len(frames), frames=frames), fps=FPS, params=no_bridge)
+    assert starts(runs) == [0, 110]
     small = np.r_[np.arange(0, 100), np.arange(102, 200)]  # 2 missing frames: allowed
     _, runs = split_runs(labelled(["push"] * len(small), frames=small), fps=FPS, params=PARAMS)
     assert starts(runs) == [0]
     assert runs.n_frames.iloc[0] == 200 and runs.n_observed.iloc[0] == 198
     assert runs.duration_s.iloc[0] == pytest.approx(2.0)
+
+
+def gap_pair(mode_a, mode_b, *, gap, v_b=(20.0, 0.0), n=40):
+    """Two stretches of one cell with ``gap`` missing frames between them."""
+    a = labelled([mode_a] * n)
+    b = labelled([mode_b] * n, frames=np.arange(n + gap, 2 * n + gap), v=v_b)
+    return pd.concat([a, b], ignore_index=True)
+
+
+def test_bridge_joins_one_run_seen_twice():
+    # a cell lost for 10 frames (out of focus, a crossing), same label and heading: one run
+    out, runs = split_runs(gap_pair("push", "push", gap=10), fps=FPS, params=PARAMS)
+    assert starts(runs) == [0] and runs.n_frames.iloc[0] == 90 and runs.n_observed.iloc[0] == 80
+    assert out.run_id.nunique() == 1
+    # the bridge's length limit
+    limit = PARAMS.max_bridge_frames
+    _, runs = split_runs(gap_pair("push", "push", gap=limit), fps=FPS, params=PARAMS)
+    assert len(runs) == 1
+    _, runs = split_runs(gap_pair("push", "push", gap=limit + 1), fps=FPS, params=PARAMS)
+    assert starts(runs) == [0, 40 + limit + 1]
+
+
+@pytest.mark.parametrize(
+    ("mode_b", "v_b"),
+    [("pull", (20.0, 0.0)), ("push", (-20.0, 0.0)), ("push", (-12.0, 16.0)), ("unknown", (20, 0))],
+)
+def test_bridge_keeps_cut_on_change(mode_b, v_b):
+    # another label, a reversal or a turn beyond reversal_angle_deg across the gap: two runs
+    # (unknown never bridges: nothing says the cell did not change)
+    mode_a = "unknown" if mode_b == "unknown" else "push"
+    _, runs = split_runs(gap_pair(mode_a, mode_b, gap=10, v_b=v_b), fps=FPS, params=PARAMS)
+    assert starts(runs) == [0, 50]
+
+
+def test_run_label_needs_labelled_frames():
+    k = PARAMS.min_labelled_frames
+    modes = ["unknown"] * 20
+    modes[5 : 5 + k - 1] = ["pull"] * (k - 1)
+    _, runs = split_runs(labelled(modes), fps=FPS, params=PARAMS)
+    assert runs["mode"].tolist() == ["unknown"]
+    modes[5 : 5 + k] = ["pull"] * k
+    _, runs = split_runs(labelled(modes), fps=FPS, params=PARAMS)
+    assert runs["mode"].tolist() == ["pull"]
 
 
 def test_short_runs_dropped_and_table_contract():
@@ -185,3 +232,18 @@ def test_smooth_blocks():
     assert smooth_blocks(lab, 5).tolist() == [22]
     assert smooth_blocks(np.array([0, 1, 0, 1, 1, 1, 1, 1, 1]), 5).tolist() == []
     assert smooth_blocks(np.array([], dtype=int), 5).tolist() == []
+
+
+def test_reversal_cut_lands_on_the_kink():
+    # The body path's kink is at frame 100; its velocity is ambiguous there (the vertex),
+    # so the cut may land on 100 or 101, never further off. (Taking the first row of the
+    # change plateau instead put it anywhere in 98..103.)
+    errors = []
+    for seed in range(20):
+        v = np.vstack([const((25, 0), 100), const((-25, 0), 100)])
+        _, runs = split_runs(
+            path_frames(v, const((2.2, 0), 200), seed=seed), fps=FPS, params=PARAMS
+        )
+        assert len(runs) == 2
+        errors.append(int(runs.start_frame.iloc[1]) - 100)
+    assert set(errors) <= {0, 1}
