@@ -242,6 +242,9 @@ class DetectParams(_Params):
     edge_margin_um: float | None = None
     chunk_frames: int = 64  # frames processed at once (bounds memory)
     tile_skip: bool = True  # skip tiles with no signal in a cheap first pass
+    # an object longer than this x the recording's median major axis is two objects end
+    # to end, split in halves (detect.elongated); None: never (the red default)
+    split_length_factor: float | None = None
 
     def validate(self) -> None:
         _check(
@@ -268,6 +271,12 @@ class DetectParams(_Params):
             "must be > 0 and <= max_area_px",
         )
         _check(self.chunk_frames >= 1, "chunk_frames", "must be >= 1")
+        if self.split_length_factor is not None:
+            _check(
+                self.split_length_factor > 1,
+                "split_length_factor",
+                "must be > 1 (a multiple of the median object length) or null",
+            )
 
     @classmethod
     def red(cls, **changes: Any) -> DetectParams:
@@ -277,8 +286,17 @@ class DetectParams(_Params):
     def green(cls, **changes: Any) -> DetectParams:
         # the rotating helix (radius 0.35 µm, 3.5 µm long) blurs to a ~1.2 µm wide smear
         # a bundle cut by the border still marks its cell's side: keep it closer to the edge
+        # bundle lengths vary ~±25 % from cell to cell and a major axis is measured to ~8 %:
+        # a single bundle stays below ~1.45 x the median; 1.6 x leaves a margin, while two
+        # bundles end to end measure 1.7-2 x
         return cls.from_dict(
-            {"object_length_um": 3.0, "object_width_um": 1.2, "edge_margin_um": 0.6, **changes}
+            {
+                "object_length_um": 3.0,
+                "object_width_um": 1.2,
+                "edge_margin_um": 0.6,
+                "split_length_factor": 1.6,
+                **changes,
+            }
         )
 
 

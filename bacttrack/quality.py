@@ -31,7 +31,10 @@ Chosen from the validation suite's 16 conditions (:mod:`bacttrack.synth.conditio
 Re-derive them when the suite's scenes or the detector change. Checked again for 0.2.0.dev1
 (``detect.settings.SPLIT_DEPTH`` 0.85; 512² x 200 frames, seed 0): strict conditions
 paired 0.86-0.95, fragments <= 2.4 per 1000, ambiguous <= 2.4 %, interpolated 1.4-7.2 %
-(10.7 % at 120 cells per 512², 15 % at 150, which warns): inside every range.
+(10.7 % at 120 cells per 512², 15 % at 150, which warns): inside every range. And for
+0.2.0.dev2 (green objects split for length, ``detect_green.split_length_factor`` 1.6;
+seeds 0-2, 39 strict scenes): paired 0.86-0.98, fragments <= 4.0 per 1000, ambiguous
+<= 3.0 %, interpolated <= 7.6 %, median |P| 2.38-3.19 µm; none warns.
 """
 
 from __future__ import annotations

@@ -24,6 +24,7 @@ from .crops import (
     _owned,
     _whole_dense_frames,
 )
+from .elongated import split_elongated
 from .filter import _bin, matched_sigma_px
 from .objects import _measure_mosaic
 
@@ -254,8 +255,13 @@ def detect_channel(
                 collect()
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
-    return drop_edge_objects(
+    table = split_elongated(
         _to_table(parts, pixel_size_um),
+        factor=params.split_length_factor,
+        pixel_size_um=pixel_size_um,
+    )
+    return drop_edge_objects(
+        table,
         shape=frames.shape[1:],
         margin_um=edge_margin_um(params),
         pixel_size_um=pixel_size_um,

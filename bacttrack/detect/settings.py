@@ -25,6 +25,9 @@ CENTROID_FRACTION = 0.25
 # points; over-splitting stays rare (20 cells, 300 frames: 4 of 4313 cell-frames with
 # two green detections within 1.2 µm, 2 before; none in red).
 SPLIT_DEPTH = 0.85
+# Objects of a recording with fewer detections than this are never split for length
+# (detect.elongated: the median major axis of a handful of objects says too little).
+SPLIT_LENGTH_MIN_OBJECTS = 50
 # Frames (of the sample) whose residual is filtered to measure the filtered noise.
 NOISE_FRAMES = 3
 # Largest mosaic (pixels) filtered at once; bounds memory of the full pass.

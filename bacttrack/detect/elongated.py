@@ -1,0 +1,71 @@
+"""Splitting objects far longer than the recording's typical one: two bundles end to end.
+
+Two bundles that line up end to end (cells swimming in file, or crossing at a shallow
+angle) form one continuous streak; the filtered profile along it does not dip, so the
+split of touching objects (:mod:`bacttrack.detect.objects`) keeps it whole, and its centre
+lies between the two bundles, ~1 µm from each. Bundle length varies from cell to cell
+by about ±25 % (axial length 2.5–5 µm over the paper's range), so an object whose major
+axis exceeds ``factor`` times the median of the recording's objects is taken for two,
+each centred on one half of its second-moment ellipse. The median is the recording's own:
+nothing here assumes a bundle length.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from . import settings
+
+# Centroid of one half of an elongated object, in units of its axial standard deviation
+# sigma = major / 4: sqrt(2 / pi) = 0.80 for a Gaussian profile, sqrt(3) / 2 = 0.87 for a
+# uniform one; a blurred streak lies between the two.
+HALF_OFFSET_SIGMA = 0.83
+
+
+def split_elongated(
+    det: pd.DataFrame, *, factor: float | None, pixel_size_um: float
+) -> pd.DataFrame:
+    """Replace each object longer than ``factor`` x the median major axis by its two halves.
+
+    Parameters
+    ----------
+    det : DataFrame
+        Detections (``DETECTION_COLUMNS``), sorted by frame.
+    factor : float or None
+        Length ratio above which an object counts as two; None leaves ``det`` as it is.
+    pixel_size_um : float
+        µm per pixel (the halves' pixel coordinates).
+
+    Returns
+    -------
+    DataFrame
+        ``det`` with every such object replaced by two rows: centres
+        ``HALF_OFFSET_SIGMA * major / 4`` either side along the major axis, half the
+        intensity, area and major axis; minor axis, orientation and SNR kept. Sorted by
+        frame (stable). With fewer than ``settings.SPLIT_LENGTH_MIN_OBJECTS`` objects the
+        median says too little and nothing is split.
+    """
+    if factor is None or len(det) < settings.SPLIT_LENGTH_MIN_OBJECTS:
+        return det
+    major = det["major_um"].to_numpy(float)
+    long = major > factor * float(np.median(major))
+    if not long.any():
+        return det
+    a = det[long]
+    theta = np.radians(a["orientation_deg"].to_numpy(float))
+    off_um = HALF_OFFSET_SIGMA * a["major_um"].to_numpy(float) / 4.0
+    dx, dy = off_um * np.cos(theta), off_um * np.sin(theta)
+    halves = []
+    for sign in (-1.0, 1.0):
+        h = a.copy()
+        h["x_um"] = a["x_um"] + sign * dx
+        h["y_um"] = a["y_um"] + sign * dy
+        h["x_px"] = a["x_px"] + sign * dx / pixel_size_um
+        h["y_px"] = a["y_px"] + sign * dy / pixel_size_um
+        h["intensity"] = a["intensity"] / 2.0
+        h["area_px"] = (a["area_px"] // 2).astype(det["area_px"].dtype)
+        h["major_um"] = a["major_um"] / 2.0
+        halves.append(h)
+    out = pd.concat([det[~long], *halves], ignore_index=True)
+    return out.sort_values("frame", kind="stable").reset_index(drop=True)
