@@ -8,11 +8,12 @@ Usage::
 Scenes are the suite's conditions (:mod:`bacttrack.synth.conditions`: bundle lengths
 2.5-5 µm, defocus, SNR, density, flow, crossing/touching cells ...) at an intermediate
 size (default 320² px x 150 frames; the suite's full size is 512² x 200). Detections
-are cached under ``--cache`` (they depend on neither linking nor pairing); linking,
-pairing, velocities, modes and runs run in-process as in :func:`bacttrack.pipeline.analyse`
-(drift given as the scene's own, as the suite does), and everything is scored with the
-suite's :func:`bacttrack.evaluate.score_analysis`, plus the quality self-check
-(:func:`bacttrack.quality.quality_check`).
+are cached under ``--cache`` (they depend on neither linking nor pairing; green ones
+before the length split of :mod:`bacttrack.detect.elongated`, which is applied here with
+the parameters given); linking, pairing, velocities, modes and runs run in-process as in
+:func:`bacttrack.pipeline.analyse` (drift given as the scene's own, as the suite does),
+and everything is scored with the suite's :func:`bacttrack.evaluate.score_analysis`, plus
+the quality self-check (:func:`bacttrack.quality.quality_check`).
 
 ``--baseline`` runs pair.py and link.py of commit ``b4f913b`` (before issue 21) with its
 defaults (3 µm radius, co-occurrence 0.3) on the same detections.
@@ -33,6 +34,7 @@ import numpy as np
 import pandas as pd
 
 from bacttrack.detect import detect_channel
+from bacttrack.detect.elongated import split_elongated
 from bacttrack.drift import Drift
 from bacttrack.evaluate import score_analysis
 from bacttrack.modes import add_velocity, label_frames
@@ -102,8 +104,11 @@ def scene(name: str, seed: int, size: int, frames: int, cache: Path) -> dict:
         "red": detect_channel(
             rec.stack[:, 0], params=p.detect_red, pixel_size_um=rec.pixel_size_um
         ),
+        # cached before the length split, which analyse_tables applies with its params
         "green": detect_channel(
-            rec.stack[:, 1], params=p.detect_green, pixel_size_um=rec.pixel_size_um
+            rec.stack[:, 1],
+            params=p.detect_green.replace(split_length_factor=None),
+            pixel_size_um=rec.pixel_size_um,
         ),
         "fps": rec.fps,
         "pixel_size_um": rec.pixel_size_um,
@@ -130,8 +135,13 @@ def analyse_tables(data: dict, params: PipelineParams, *, baseline: bool = False
     vx, vy = data["drift"]
     drift = Drift(vx_um_s=vx, vy_um_s=vy) if (vx or vy) else Drift.zero()
     dv = (vx, vy) if params.link.predictive else None
+    green = split_elongated(
+        data["green"],
+        factor=params.detect_green.split_length_factor,
+        pixel_size_um=data["pixel_size_um"],
+    )
     tr = link_mod.link_channel(data["red"], params=params.link, fps=fps, drift_um_s=dv)
-    tg = link_mod.link_channel(data["green"], params=params.link, fps=fps, drift_um_s=dv)
+    tg = link_mod.link_channel(green, params=params.link, fps=fps, drift_um_s=dv)
     if baseline:
         paired, info = pair_mod.pair_tracks(tr, tg, params=pp), {}
     else:
