@@ -50,8 +50,10 @@ from ._schema import RUN_TABLE_COLUMNS as RUN_COLUMNS
 from .params import RunParams
 
 _UNKNOWN = MODES.index("unknown")
-PLATEAU_FRACTION = 0.9
 _PASSIVE = MODES.index("passive")
+# a turn is cut at the middle of the rows whose velocity change is within this fraction
+# of the turn's largest (turn_cuts)
+PLATEAU_FRACTION = 0.9
 
 
 def _mode_codes(mode: pd.Series) -> np.ndarray:
@@ -195,7 +197,8 @@ def _drop_near(cuts: np.ndarray, turns: np.ndarray, seg: np.ndarray, frame: np.n
     return cuts[np.minimum(lo, hi) > w]
 
 
-def _at(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
+def _marked(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
+    """Bool array of ``n`` rows, True at the positions in ``a`` and in ``b``."""
     out = np.zeros(n, dtype=bool)
     out[a] = True
     out[b] = True
@@ -376,7 +379,7 @@ def split_runs(
         runs["mode"].to_numpy(),
         vx,
         vy,
-        gap & ~new_cell & ~_at(turns, labels, len(run)),
+        gap & ~new_cell & ~_marked(turns, labels, len(run)),
         params=params,
     )
     if len(bridged):

@@ -41,12 +41,15 @@ serve a whole chunk of frames. A crowded frame, whose crops would cover it whole
 The chunks of frames (``DetectParams.chunk_frames``, never crossing a background block)
 are independent given their block's model, so :func:`detect_channel` hands them and the
 block models to a thread pool (``threads``, every core by default) and joins the results
-in frame order: the same detections, byte for byte, for any number of threads.
+in frame order: the same detections, byte for byte, for any number of threads. Last,
+objects far longer than the recording's median (``split_length_factor``, the green
+default: two bundles end to end) are replaced by their two halves
+(:func:`~bacttrack.detect.elongated.split_elongated`), over the whole table at once.
 
 Layout: :mod:`.background` (steps 1-3, :func:`block_model`), :mod:`.filter` (the matched
 filter, block sums), :mod:`.crops` (tile-skip crops, mosaics, hot-pixel corrections),
-:mod:`.objects` (steps 5-7), :mod:`.channel` (:func:`detect_channel`, the table) and
-:mod:`.settings` (the tuning constants).
+:mod:`.objects` (steps 5-7), :mod:`.elongated` (the length split), :mod:`.channel`
+(:func:`detect_channel`, the table) and :mod:`.settings` (the tuning constants).
 """
 
 from . import settings
