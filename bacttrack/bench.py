@@ -271,8 +271,8 @@ def format_suite_table(results: list[dict[str, Any]]) -> str:
             cells.append(f"{txt:>8}")
         verdict = {True: "yes", False: "NO", None: "-"}[r["pass"]]
         lines.append(
-            f"{r['condition']:<18} {r['target_class']:<7} {sc['truth_cells_visible']:>5} "
-            f"{sc['n_runs_truth']:>4} " + " ".join(cells) + f"  {verdict}"
+            f"{r['condition']:<18} {r['target_class']:<7} {sc['truth_cells_visible']:>5.0f} "
+            f"{sc['n_runs_truth']:>4.0f} " + " ".join(cells) + f"  {verdict}"
         )
     n_t = sum(r["pass"] is not None for r in results)
     n_p = sum(r["pass"] is True for r in results)
@@ -286,33 +286,76 @@ def run_suite(
     *,
     quick: bool = False,
     seed: int = 0,
+    seeds: list[int] | tuple[int, ...] | None = None,
     progress: Any = None,
     workdir: str | os.PathLike | None = None,
     keep: str | os.PathLike | None = None,
 ) -> dict[str, Any]:
-    """Score every named suite condition (all by default); the bench JSON's content."""
+    """Score every named suite condition (all by default); the bench JSON's content.
+
+    ``seeds`` (default: ``[seed]``) draws each condition once per seed; with more than
+    one, a condition's ``scores`` are the means over its seeds, its targets are checked on
+    those means, and ``per_seed`` holds each seed's own scores and verdict (one run is
+    1-2 points of a run share, so a single scene is a noisy verdict). ``keep`` then gets
+    one ``seed<N>/`` folder per seed.
+    """
     from . import __version__
     from .evaluate import score_condition
     from .synth.conditions import TARGETS, condition_names
 
     names = names or condition_names()
+    seeds = [int(seed)] if seeds is None else [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds: give at least one seed")
     results = []
     t0 = time.perf_counter()
     for n in names:
-        if progress is not None:
-            progress(f"condition {n} ...")
-        results.append(score_condition(n, quick=quick, seed=seed, workdir=workdir, keep=keep))
+        per = []
+        for s in seeds:
+            if progress is not None:
+                progress(f"condition {n} ..." if len(seeds) == 1 else f"condition {n} seed {s} ...")
+            k = keep if keep is None or len(seeds) == 1 else Path(keep) / f"seed{s}"
+            per.append(score_condition(n, quick=quick, seed=s, workdir=workdir, keep=k))
+        results.append(per[0] if len(per) == 1 else combine_seeds(per))
     return _no_nan(
         {
             "version": __version__,
             "suite": "quick" if quick else "full",
-            "seed": seed,
+            "seed": seeds[0],
+            "seeds": seeds,
             "cpu_count": os.cpu_count(),
             "wall_s": time.perf_counter() - t0,
             "targets": {k: {m: list(v) for m, v in t.items()} for k, t in TARGETS.items()},
             "conditions": results,
         }
     )
+
+
+def combine_seeds(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
+    """One condition's results over several seeds (:func:`score_condition` dicts): the
+    mean of every numeric score (NaN where no seed has the figure), targets on the means."""
+    import numpy as np
+
+    from .evaluate import check_targets
+
+    first = per_seed[0]
+    keys = [k for k, v in first["scores"].items() if isinstance(v, int | float)]
+    scores: dict[str, float] = {}
+    for k in keys:
+        vals = np.array([r["scores"].get(k, np.nan) for r in per_seed], dtype=float)
+        vals = vals[np.isfinite(vals)]
+        scores[k] = float(vals.mean()) if len(vals) else float("nan")
+    targets = check_targets(scores, first["target_class"]) if first["targets"] else {}
+    return {
+        **{k: v for k, v in first.items() if k not in ("seed", "scores", "targets", "pass")},
+        "seed": [r["seed"] for r in per_seed],
+        "scores": scores,
+        "targets": targets,
+        "pass": all(t["pass"] for t in targets.values()) if targets else None,
+        "per_seed": [
+            {"seed": r["seed"], "scores": r["scores"], "pass": r["pass"]} for r in per_seed
+        ],
+    }
 
 
 def _no_nan(obj: Any) -> Any:
@@ -368,7 +411,13 @@ def _no_nan(obj: Any) -> Any:
     default=None,
     help="With --suite: write the figures here (default: the --out file).",
 )
-@click.option("--seed", type=int, default=0, show_default=True, help="With --suite: scene seed.")
+@click.option(
+    "--seed",
+    "seeds",
+    type=int,
+    multiple=True,
+    help="With --suite: scene seed (default 0); repeat it for the mean over several seeds.",
+)
 @click.option(
     "--speed",
     is_flag=True,
@@ -384,7 +433,7 @@ def bench_command(
     quick: bool,
     conditions: tuple[str, ...],
     json_path: str | None,
-    seed: int,
+    seeds: tuple[int, ...] = (),
     speed: bool = False,
 ) -> None:
     """Speed, memory and accuracy on synthetic scenes; prints a table, writes JSON.
@@ -407,10 +456,12 @@ def bench_command(
         res = run_suite(
             list(conditions) or None,
             quick=quick,
-            seed=seed,
+            seeds=list(seeds) or [0],
             progress=lambda m: click.echo(m, err=True),
             workdir=workdir,
         )
+        if len(res["seeds"]) > 1:
+            click.echo(f"means over seeds {', '.join(map(str, res['seeds']))}")
         click.echo(format_suite_table(res["conditions"]))
         write_json(res, json_path or out_path)
         return
@@ -421,8 +472,8 @@ def bench_command(
         click.echo(format_speed(res))
         save_results(res, json_path or out_path)
         return
-    if quick or conditions or json_path:
-        raise click.UsageError("--quick, --condition and --json need --suite")
+    if quick or conditions or json_path or seeds:
+        raise click.UsageError("--quick, --condition, --json and --seed need --suite")
     names = [s.strip() for s in scenes.split(",") if s.strip()]
     for n in names:
         if n not in SCENES:

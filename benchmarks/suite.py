@@ -1,11 +1,12 @@
 """The validation suite: every named condition scored against its targets.
 
-Usage: python benchmarks/suite.py [--quick] [--condition NAME ...] [--seed N] [--out PATH]
+Usage: python benchmarks/suite.py [--quick] [--condition NAME ...] [--seed N ...] [--out PATH]
        [--keep DIR]
 
 The same as ``bacttrack bench --suite``, writing ``benchmarks/results/<version>.json``
-(``<version>-quick.json`` with ``--quick``) and ``.txt`` with the table beside it, so that
-results of successive versions sit side by side. Conditions, sizes and targets are in
+(``<version>-quick.json`` with ``--quick``; ``<version>-seeds.json`` for the means over
+several ``--seed``) and ``.txt`` with the table beside it, so that results of successive
+versions sit side by side. Conditions, sizes and targets are in
 ``bacttrack.synth.conditions``; the figures are defined in ``bacttrack.evaluate``
 (``score_analysis``). The full suite (512² x 200 frames per condition) takes about
 1 min per condition on one free core.
@@ -29,20 +30,24 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small scenes (256² x 60 frames)")
     ap.add_argument("--condition", action="append", choices=list(CONDITIONS), default=None)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, action="append", help="repeat for the mean over seeds")
     ap.add_argument("--out", type=Path, default=None, help="JSON path (default: results/)")
     ap.add_argument("--keep", type=Path, default=None, help="keep frames/runs/truth CSVs here")
     args = ap.parse_args(argv)
+    seeds = args.seed or [0]
     res = run_suite(
         args.condition,
         quick=args.quick,
-        seed=args.seed,
+        seeds=seeds,
         progress=lambda m: print(m, file=sys.stderr, flush=True),
         keep=args.keep,
     )
     table = format_suite_table(res["conditions"])
+    if len(seeds) > 1:
+        table = f"means over seeds {', '.join(map(str, seeds))}\n" + table
     print(table)
-    out = args.out or RESULTS / f"{__version__}{'-quick' if args.quick else ''}.json"
+    tail = ("-quick" if args.quick else "") + ("-seeds" if len(seeds) > 1 else "")
+    out = args.out or RESULTS / f"{__version__}{tail}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(res, out)
     out.with_suffix(".txt").write_text(table + "\n")

@@ -219,3 +219,58 @@ def test_suite_table_marks_misses_and_keeps_nan_out_of_json():
     assert row[4] == "0.500*" and row[5] == "0.990" and row[8] == "n/a*" and row[-1] == "NO"
     assert "0 of 1 conditions" in table
     assert _no_nan(r)["scores"]["run_accuracy"] is None
+
+
+def test_seeds_are_combined_as_means_with_targets_on_the_means():
+    from bacttrack.bench import combine_seeds
+
+    def one(seed, paired, share, run_acc):
+        scores = {"truth_cells_visible": 28, "n_runs_truth": 90 + seed, "body_recall": 0.99}
+        scores.update(paired_fraction=paired, run_share_max_diff_pp=share, run_accuracy=run_acc)
+        targets = evaluate.check_targets(scores, "strict")
+        return {
+            "condition": "baseline",
+            "description": "d",
+            "seed": seed,
+            "target_class": "strict",
+            "scores": scores,
+            "targets": targets,
+            "pass": all(t["pass"] for t in targets.values()),
+        }
+
+    # seed 0 misses the share target alone, seed 1 the paired one; their means meet both
+    per = [one(0, 0.99, 3.0, float("nan")), one(1, 0.93, 0.5, 0.97)]
+    out = combine_seeds(per)
+    assert out["seed"] == [0, 1] and [p["seed"] for p in out["per_seed"]] == [0, 1]
+    assert out["scores"]["paired_fraction"] == pytest.approx(0.96)
+    assert out["scores"]["run_share_max_diff_pp"] == pytest.approx(1.75)
+    assert out["scores"]["n_runs_truth"] == pytest.approx(90.5)
+    assert out["scores"]["run_accuracy"] == pytest.approx(0.97)  # a NaN seed is left out
+    assert (
+        out["targets"]["paired_fraction"]["pass"]
+        and out["targets"]["run_share_max_diff_pp"]["pass"]
+    )
+    assert not per[0]["targets"]["run_share_max_diff_pp"]["pass"]
+    assert not per[1]["targets"]["paired_fraction"]["pass"]
+    assert out["per_seed"][0]["scores"] is per[0]["scores"]
+
+
+def test_bench_seed_needs_the_suite():
+    from click.testing import CliRunner
+
+    from bacttrack.bench import bench_command
+
+    res = CliRunner().invoke(bench_command, ["--seed", "1"])
+    assert res.exit_code == 2 and "--suite" in res.output
+
+
+def test_run_suite_over_two_seeds(tmp_path):
+    from bacttrack.bench import run_suite
+
+    res = run_suite(["sparse_10"], quick=True, seeds=[0, 1], keep=tmp_path)
+    (cond,) = res["conditions"]
+    assert res["seeds"] == [0, 1] and cond["seed"] == [0, 1]
+    a, b = (p["scores"]["body_recall"] for p in cond["per_seed"])
+    assert cond["scores"]["body_recall"] == pytest.approx((a + b) / 2)
+    assert (tmp_path / "seed0" / "sparse_10_frames.csv").exists()
+    assert (tmp_path / "seed1" / "sparse_10_runs.csv").exists()
