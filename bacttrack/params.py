@@ -391,8 +391,10 @@ class PairParams(_Params):
     # interpolate a paired bundle over detector dropouts up to this long; 0 disables
     fill_gap_frames: int = 2
     # carry the bundle over longer unpaired stretches in the body's frame (P turned with
-    # the body axis) when P on both sides agrees within carry_agree_um; 0 disables
-    carry_gap_frames: int = 15
+    # the body axis) when P on both sides agrees within carry_agree_um; 0 disables. 30
+    # (0.3 s, about a mean run): bundles merged with a neighbour's often stay merged for
+    # longer than 15 frames, and the agreement test keeps out a mode change in between
+    carry_gap_frames: int = 30
     carry_agree_um: float = 1.0
     # leave unpaired a body whose area exceeds this x the recording's median body area
     # (two touching or overlapping cells seen as one blob); 0 disables

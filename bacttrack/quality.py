@@ -33,8 +33,10 @@ Re-derive them when the suite's scenes or the detector change. Checked again for
 paired 0.86-0.95, fragments <= 2.4 per 1000, ambiguous <= 2.4 %, interpolated 1.4-7.2 %
 (10.7 % at 120 cells per 512², 15 % at 150, which warns): inside every range. And for
 0.2.0.dev2 (green objects split for length, ``detect_green.split_length_factor`` 1.6;
-seeds 0-2, 39 strict scenes): paired 0.86-0.98, fragments <= 4.0 per 1000, ambiguous
-<= 3.0 %, interpolated <= 7.6 %, median |P| 2.38-3.19 µm; none warns.
+P carried over up to 30 frames, ``pair.carry_gap_frames``; seeds 0-2, 39 strict scenes):
+paired 0.88-0.98, fragments <= 4.0 per 1000, ambiguous <= 3.0 %, interpolated 0.5-9.7 %,
+median |P| 2.38-3.19 µm; none warns. Crowded, seed 0: interpolated 13.6 % at 120 cells
+per 512² and 18 % at 150, which warn.
 """
 
 from __future__ import annotations

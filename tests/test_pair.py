@@ -391,10 +391,13 @@ def test_unpaired_stretch_is_carried_with_the_turning_body():
 
 def test_carry_stops_at_long_gaps_track_ends_and_changed_p():
     red, green, bundle = turning_cell()
-    # too long a gap (30 > 15 frames), and the first and last 10 frames: nothing made up
-    gone = green.frame.between(40, 69) | (green.frame < 10) | (green.frame >= 110)
+    # one frame longer a gap than carry_gap_frames, and the first and last 10 frames:
+    # nothing made up
+    last = 40 + PARAMS.carry_gap_frames  # frames 40..last: carry_gap_frames + 1 frames
+    assert last < 100
+    gone = green.frame.between(40, last) | (green.frame < 10) | (green.frame >= 110)
     out = pair_tracks(red, green[~gone], params=PARAMS).set_index("frame")
-    assert out.loc[40:69, "flag_x_um"].isna().all()
+    assert out.loc[40:last, "flag_x_um"].isna().all()
     assert out.loc[:9, "flag_x_um"].isna().all() and out.loc[110:, "flag_x_um"].isna().all()
     # a bundle that wraps onto the body inside the gap: P before and after disagree
     red, green, _ = turning_cell()
