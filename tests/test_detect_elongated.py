@@ -56,6 +56,17 @@ def test_only_objects_far_longer_than_the_median_are_split():
     )
 
 
+def test_a_large_round_blob_is_not_two_bundles():
+    # as long as a pair of bundles but nearly as wide (a defocused blob): left whole
+    det = table(80)
+    blob = table(1, major_um=7.0, frame=3).assign(
+        minor_um=7.0 / settings.SPLIT_LENGTH_MIN_ASPECT + 0.1
+    )
+    det = pd.concat([det, blob], ignore_index=True)
+    out = split_elongated(det, factor=1.6, pixel_size_um=PX)
+    assert len(out) == len(det) and (out.frame == 3).sum() == 1
+
+
 def test_nothing_split_without_a_factor_or_enough_objects():
     det = pd.concat([table(80), table(1, major_um=9.0, frame=1)], ignore_index=True)
     assert split_elongated(det, factor=None, pixel_size_um=PX) is det

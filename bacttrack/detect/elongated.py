@@ -4,7 +4,7 @@ Two bundles that line up end to end (cells swimming in file, or crossing at a sh
 angle) form one continuous streak; the filtered profile along it does not dip, so the
 split of touching objects (:mod:`bacttrack.detect.objects`) keeps it whole, and its centre
 lies between the two bundles, ~1 µm from each. Bundle length varies from cell to cell
-by about ±25 % (axial length 2.5–5 µm over the paper's range), so an object whose major
+by about ±25 % (axial length 2.5–5 µm over the paper's range), so a streak whose major
 axis exceeds ``factor`` times the median of the recording's objects is taken for two,
 each centred on one half of its second-moment ellipse. The median is the recording's own:
 nothing here assumes a bundle length.
@@ -42,14 +42,19 @@ def split_elongated(
     DataFrame
         ``det`` with every such object replaced by two rows: centres
         ``HALF_OFFSET_SIGMA * major / 4`` either side along the major axis, half the
-        intensity, area and major axis; minor axis, orientation and SNR kept. Sorted by
-        frame (stable). With fewer than ``settings.SPLIT_LENGTH_MIN_OBJECTS`` objects the
-        median says too little and nothing is split.
+        intensity, area and major axis; minor axis, orientation and SNR kept. Only
+        streaks are split: objects at least ``settings.SPLIT_LENGTH_MIN_ASPECT`` times as
+        long as wide. Sorted by frame (stable). With fewer than
+        ``settings.SPLIT_LENGTH_MIN_OBJECTS`` objects the median says too little and
+        nothing is split.
     """
     if factor is None or len(det) < settings.SPLIT_LENGTH_MIN_OBJECTS:
         return det
     major = det["major_um"].to_numpy(float)
-    long = major > factor * float(np.median(major))
+    minor = det["minor_um"].to_numpy(float)
+    long = (major > factor * float(np.median(major))) & (
+        major >= settings.SPLIT_LENGTH_MIN_ASPECT * minor
+    )
     if not long.any():
         return det
     a = det[long]

@@ -28,6 +28,10 @@ SPLIT_DEPTH = 0.85
 # Objects of a recording with fewer detections than this are never split for length
 # (detect.elongated: the median major axis of a handful of objects says too little).
 SPLIT_LENGTH_MIN_OBJECTS = 50
+# ... and only objects at least this many times longer than wide: two bundles in a line
+# are streaks (a single bundle's smear is 2.4-3 x as long as wide), while a large round blob
+# (a defocused or wrapped bundle, noise) is not two bundles end to end.
+SPLIT_LENGTH_MIN_ASPECT = 2.0
 # Frames (of the sample) whose residual is filtered to measure the filtered noise.
 NOISE_FRAMES = 3
 # Largest mosaic (pixels) filtered at once; bounds memory of the full pass.
