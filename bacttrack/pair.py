@@ -359,6 +359,40 @@ def merged_bundle(
     return out
 
 
+CELL_MERGE_WINDOW_FRAMES = 51  # ~0.5 s: longer than most merges, short of focus drifts
+
+
+def merged_for_cell(
+    body_id: np.ndarray, frame: np.ndarray, intensity: np.ndarray, *, ratio: float
+) -> np.ndarray:
+    """Rows whose paired bundle is far brighter than the cell's own bundles around it.
+
+    :func:`merged_bundle` compares a detection with its bundle track, which misses a merge
+    that is a track of its own (a neighbour's bundle and this cell's, one blob from the
+    moment they touch). Here the reference is the running median of the intensities of
+    the bundles paired with this body over ``CELL_MERGE_WINDOW_FRAMES`` frames
+    (``pair.cell_merged_intensity_ratio``; off by default: it also drops bundles that
+    come into focus, see docs/validation.md).
+    """
+    out = np.zeros(len(body_id), dtype=bool)
+    ok = np.isfinite(intensity)
+    if not ok.any():
+        return out
+    df = pd.DataFrame(
+        {"b": body_id[ok], "f": frame[ok], "i": intensity[ok]}, index=np.flatnonzero(ok)
+    )
+    df = df.sort_values(["b", "f"])
+    ref = (
+        df.groupby("b")["i"]
+        .rolling(CELL_MERGE_WINDOW_FRAMES, center=True, min_periods=1)
+        .median()
+        .reset_index(level=0, drop=True)
+        .reindex(df.index)
+    )
+    out[df.index.to_numpy()] = (df["i"] / ref).to_numpy() > ratio
+    return out
+
+
 def merged_body(red: pd.DataFrame, *, ratio: float) -> np.ndarray:
     """Body detections far larger than the recording's median body.
 
@@ -645,6 +679,13 @@ def pair_tracks(
         paired &= ~merged_bundle(
             np.where(paired, green_id, -1), frame, green, ratio=params.merged_intensity_ratio
         )
+        if params.cell_merged_intensity_ratio > 0:
+            paired &= ~merged_for_cell(
+                red["track_id"].to_numpy(),
+                frame,
+                np.where(paired, green["intensity"].to_numpy(float)[js], np.nan),
+                ratio=params.cell_merged_intensity_ratio,
+            )
     # rows the opt-in filters leave unpaired are not bridged by carry_bundle either
     held = np.zeros(n, dtype=bool)
     if params.merged_body_ratio > 0:

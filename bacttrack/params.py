@@ -388,6 +388,10 @@ class PairParams(_Params):
     # leave a frame unpaired when its bundle is this much brighter than the bundle track's
     # median: two touching bundles detected as one blob; 0 disables
     merged_intensity_ratio: float = 1.6
+    # ... or this much brighter than the running median of the bundles paired with the
+    # same body (a merge that is a bundle track of its own); 0 disables. 1.6 trades about
+    # 1-1.5 points of paired frames for +0.4-0.7 points of own bundle (docs/validation.md)
+    cell_merged_intensity_ratio: float = 0.0
     # interpolate a paired bundle over detector dropouts up to this long; 0 disables
     fill_gap_frames: int = 2
     # carry the bundle over longer unpaired stretches in the body's frame (P turned with
@@ -407,6 +411,11 @@ class PairParams(_Params):
         _check(self.carry_gap_frames >= 0, "carry_gap_frames", "must be >= 0 (0 disables)")
         _check(self.carry_agree_um > 0, "carry_agree_um", "must be > 0 (µm)")
         _check(self.merged_body_ratio >= 0, "merged_body_ratio", "must be >= 0 (0 disables)")
+        _check(
+            self.cell_merged_intensity_ratio >= 0,
+            "cell_merged_intensity_ratio",
+            "must be >= 0 (0 disables)",
+        )
         _check(
             self.body_length_um > 0 and self.max_bundle_length_um > 0,
             "body_length_um/max_bundle_length_um",

@@ -355,6 +355,35 @@ def test_merged_body_left_unpaired_when_asked():
     assert plain["flag_x_um"].notna().all()
 
 
+def test_merge_that_is_a_track_of_its_own_left_to_the_carry_when_asked():
+    """Cell 0's bundle is seen for 15 frames as a new, twice as bright track (a blob with a
+    neighbour's bundle). Its own track's median cannot flag it; the cell's running median
+    can (cell_merged_intensity_ratio), and the carry then bridges the stretch."""
+    rng = np.random.default_rng(27)
+    cells = [
+        (c, 40 + c, *cell_tracks((12.0 * c, 0.0), (0.0, 20.0), (0.0, 3.0), 80, rng=rng))
+        for c in range(4)
+    ]
+    red, green = tables(cells)
+    green["intensity"] = 1000.0
+    blob = (green.track_id == 40) & green.frame.between(30, 44)
+    green.loc[blob, "track_id"] = 99
+    green.loc[blob, "intensity"] = 2100.0
+    green.loc[(green.track_id == 40) & (green.frame >= 45), "track_id"] = 98
+    plain = pair_tracks(red, green, params=PARAMS).set_index(["cell_id", "frame"]).loc[0]
+    assert (plain.loc[30:44, "green_track_id"] == 99).all()
+    strict = pair_tracks(red, green, params=PARAMS.replace(cell_merged_intensity_ratio=1.6))
+    s0 = strict.set_index(["cell_id", "frame"]).loc[0]
+    assert s0.loc[30:44, "green_track_id"].isna().all() and s0.loc[30:44, "flag_interpolated"].all()
+    assert (s0.loc[45:, "green_track_id"] == 98).all() and (
+        s0.loc[:29, "green_track_id"] == 40
+    ).all()
+    others = strict[strict.cell_id != 0]
+    assert others["green_track_id"].notna().all()  # steady bundles are never flagged
+    with pytest.raises(ValueError, match="cell_merged_intensity_ratio"):
+        PairParams(cell_merged_intensity_ratio=-1)
+
+
 # --------------------------------------------------------------------------- carry
 
 
