@@ -371,8 +371,9 @@ def merged_for_cell(
     that is a track of its own (a neighbour's bundle and this cell's, one blob from the
     moment they touch). Here the reference is the running median of the intensities of
     the bundles paired with this body over ``CELL_MERGE_WINDOW_FRAMES`` frames
-    (``pair.cell_merged_intensity_ratio``; off by default: it also drops bundles that
-    come into focus, see docs/validation.md).
+    (``pair.cell_merged_intensity_ratio``; off by default: the merges it finds often last
+    longer than the carry bridges, so it trades paired frames for own-bundle accuracy,
+    see docs/validation.md).
     """
     out = np.zeros(len(body_id), dtype=bool)
     ok = np.isfinite(intensity)
