@@ -327,6 +327,18 @@ def track_term(
 MERGE_WINDOW_FRAMES = 21
 
 
+def _running_median(df: pd.DataFrame, by: str, col: str, window: int) -> pd.Series:
+    """Centred running median of ``col`` within each ``by`` group (rows sorted by group and
+    frame), aligned with ``df``'s index."""
+    return (
+        df.groupby(by)[col]
+        .rolling(window, center=True, min_periods=1)
+        .median()
+        .reset_index(level=0, drop=True)
+        .reindex(df.index)
+    )
+
+
 def merged_bundle(
     green_id: np.ndarray, frame: np.ndarray, green_tracks: pd.DataFrame, *, ratio: float
 ) -> np.ndarray:
@@ -342,13 +354,7 @@ def merged_bundle(
         return out
     # a rolling median follows slow focus changes; merges are brief events
     g = g.sort_values(["track_id", "frame"])
-    ref = (
-        g.groupby("track_id")["intensity"]
-        .rolling(MERGE_WINDOW_FRAMES, center=True, min_periods=1)
-        .median()
-        .reset_index(level=0, drop=True)
-        .reindex(g.index)
-    )
+    ref = _running_median(g, "track_id", "intensity", MERGE_WINDOW_FRAMES)
     key = pd.MultiIndex.from_frame(g[["track_id", "frame"]].astype(np.int64))
     level = pd.Series((g["intensity"] / ref).to_numpy(), index=key)
     level = level[~level.index.duplicated()]
@@ -383,13 +389,7 @@ def merged_for_cell(
         {"b": body_id[ok], "f": frame[ok], "i": intensity[ok]}, index=np.flatnonzero(ok)
     )
     df = df.sort_values(["b", "f"])
-    ref = (
-        df.groupby("b")["i"]
-        .rolling(CELL_MERGE_WINDOW_FRAMES, center=True, min_periods=1)
-        .median()
-        .reset_index(level=0, drop=True)
-        .reindex(df.index)
-    )
+    ref = _running_median(df, "b", "i", CELL_MERGE_WINDOW_FRAMES)
     out[df.index.to_numpy()] = (df["i"] / ref).to_numpy() > ratio
     return out
 

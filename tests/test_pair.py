@@ -335,15 +335,20 @@ def test_bundle_dropout_is_interpolated_not_a_reassigned_frame():
     assert off.set_index("frame").loc[[20, 21], "flag_x_um"].isna().all()
 
 
+def four_swimmers(*, seed: int, n_frames: int):
+    """Red and green tracks of four parallel pushers 12 µm apart (bodies 0-3, bundles 40-43)."""
+    rng = np.random.default_rng(seed)
+    cells = [
+        (c, 40 + c, *cell_tracks((12.0 * c, 0.0), (0.0, 20.0), (0.0, 3.0), n_frames, rng=rng))
+        for c in range(4)
+    ]
+    return tables(cells)
+
+
 def test_merged_body_left_unpaired_when_asked():
     """A body blob twice the median area (two touching cells) is unpaired with
     merged_body_ratio, paired without."""
-    rng = np.random.default_rng(26)
-    cells = [
-        (c, 40 + c, *cell_tracks((12.0 * c, 0.0), (0.0, 20.0), (0.0, 3.0), 60, rng=rng))
-        for c in range(4)
-    ]
-    red, green = tables(cells)
+    red, green = four_swimmers(seed=26, n_frames=60)
     red["area_px"] = 400
     merged = (red.track_id == 0) & red.frame.between(10, 19)
     red.loc[merged, "area_px"] = 800
@@ -359,12 +364,7 @@ def test_merge_that_is_a_track_of_its_own_left_to_the_carry_when_asked():
     """Cell 0's bundle is seen for 15 frames as a new, twice as bright track (a blob with a
     neighbour's bundle). Its own track's median cannot flag it; the cell's running median
     can (cell_merged_intensity_ratio), and the carry then bridges the stretch."""
-    rng = np.random.default_rng(27)
-    cells = [
-        (c, 40 + c, *cell_tracks((12.0 * c, 0.0), (0.0, 20.0), (0.0, 3.0), 80, rng=rng))
-        for c in range(4)
-    ]
-    red, green = tables(cells)
+    red, green = four_swimmers(seed=27, n_frames=80)
     green["intensity"] = 1000.0
     blob = (green.track_id == 40) & green.frame.between(30, 44)
     green.loc[blob, "track_id"] = 99
