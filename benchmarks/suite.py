@@ -6,7 +6,9 @@ Usage: python benchmarks/suite.py [--quick] [--condition NAME ...] [--seed N ...
 The same as ``bacttrack bench --suite``, writing ``benchmarks/results/<version>.json``
 (``<version>-quick.json`` with ``--quick``; ``<version>-seeds.json`` for the means over
 several ``--seed``) and ``.txt`` with the table beside it, so that results of successive
-versions sit side by side. Conditions, sizes and targets are in
+versions sit side by side. Both are written together or not at all, and an existing file
+is replaced only when bacttrack wrote it (the folder's registry): move a committed result
+away to measure the same version again. Conditions, sizes and targets are in
 ``bacttrack.synth.conditions``; the figures are defined in ``bacttrack.evaluate``
 (``score_analysis``). The full suite (512² x 200 frames per condition) takes about
 1 min per condition on one free core.
@@ -19,7 +21,7 @@ import sys
 from pathlib import Path
 
 from bacttrack import __version__
-from bacttrack._io import write_json
+from bacttrack._io import json_text, output_files
 from bacttrack.bench import format_suite_table, run_suite
 from bacttrack.synth.conditions import CONDITIONS
 
@@ -49,8 +51,10 @@ def main(argv: list[str] | None = None) -> int:
     tail = ("-quick" if args.quick else "") + ("-seeds" if len(seeds) > 1 else "")
     out = args.out or RESULTS / f"{__version__}{tail}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    write_json(res, out)
-    out.with_suffix(".txt").write_text(table + "\n")
+    # both or neither, and never over a file bacttrack did not write
+    with output_files([out, out.with_suffix(".txt")]) as (tmp_json, tmp_txt):
+        tmp_json.write_text(json_text(res))
+        tmp_txt.write_text(table + "\n")
     print(f"wrote {out}", file=sys.stderr)
     return 0
 
