@@ -442,8 +442,12 @@ def bench_command(
     defocus, dim cells, crowding, flow, bleaching, crossing, touching and turning cells,
     hot pixels), each against its targets.
     """
-    from ._io import write_json
+    from ._io import check_output_file, json_text, output_file
     from .errors import InputError
+
+    def write(obj: Any, path: str) -> None:  # never over a file bacttrack did not write
+        with output_file(path) as tmp:
+            tmp.write_text(json_text(obj))
 
     if suite:
         from .synth.conditions import CONDITIONS
@@ -453,6 +457,7 @@ def bench_command(
                 raise InputError(
                     f"--condition: unknown condition {n!r}; choose from {', '.join(CONDITIONS)}"
                 )
+        check_output_file(json_path or out_path)  # refuse before the long run, not after
         res = run_suite(
             list(conditions) or None,
             quick=quick,
@@ -463,7 +468,7 @@ def bench_command(
         if len(res["seeds"]) > 1:
             click.echo(f"means over seeds {', '.join(map(str, res['seeds']))}")
         click.echo(format_suite_table(res["conditions"]))
-        write_json(res, json_path or out_path)
+        write(res, json_path or out_path)
         return
     if speed:  # issue 19's speed figures (bacttrack/bench_speed.py)
         from .bench_speed import format_speed, run_speed_bench, save_results
@@ -474,6 +479,7 @@ def bench_command(
         return
     if quick or conditions or json_path or seeds:
         raise click.UsageError("--quick, --condition, --json and --seed need --suite")
+    check_output_file(out_path)
     names = [s.strip() for s in scenes.split(",") if s.strip()]
     for n in names:
         if n not in SCENES:
@@ -488,4 +494,4 @@ def bench_command(
             results.append(run_in_subprocess(n, wd, accuracy=not no_accuracy))
     click.echo(format_table(results))
     click.echo(f"\nCLI start-up (`bacttrack --version`, fresh interpreter): {startup:.2f} s")
-    write_json({"startup_s": startup, "scenes": results, "cpu_count": os.cpu_count()}, out_path)
+    write({"startup_s": startup, "scenes": results, "cpu_count": os.cpu_count()}, out_path)

@@ -9,6 +9,8 @@ reported by ``bacttrack bench --suite``).
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -274,3 +276,28 @@ def test_run_suite_over_two_seeds(tmp_path):
     assert cond["scores"]["body_recall"] == pytest.approx((a + b) / 2)
     assert (tmp_path / "seed0" / "sparse_10_frames.csv").exists()
     assert (tmp_path / "seed1" / "sparse_10_runs.csv").exists()
+
+
+def test_bench_never_writes_over_a_file_it_did_not_write(tmp_path):
+    from click.testing import CliRunner
+
+    from bacttrack.cli import main
+
+    theirs = tmp_path / "results.json"
+    theirs.write_text("a user's own file\n")
+    for args in (
+        ["--suite", "--quick", "--condition", "sparse_10", "--json", str(theirs)],
+        ["--scenes", "256", "--out", str(theirs)],
+    ):
+        res = CliRunner().invoke(main, ["bench", *args])
+        assert res.exit_code == 2, res.output
+        assert "not written by bacttrack" in res.output
+        assert theirs.read_text() == "a user's own file\n"
+    # a new name is written, and may be written again by bacttrack
+    ours = tmp_path / "ours.json"
+    for _ in range(2):
+        res = CliRunner().invoke(
+            main, ["bench", "--suite", "--quick", "--condition", "sparse_10", "--json", str(ours)]
+        )
+        assert res.exit_code == 0, res.output
+    assert json.loads(ours.read_text())["conditions"][0]["condition"] == "sparse_10"
