@@ -33,9 +33,11 @@ def _csv_column(col: pd.Series) -> list[str] | None:
     dtype = col.dtype
     if isinstance(dtype, np.dtype):
         values = col.to_numpy()
-        if dtype == np.float64:
+        if dtype.kind == "f" and dtype.itemsize <= 8:
+            # float32 widens exactly; pandas formats the same widened value
             fmt = CSV_FLOAT_FORMAT
-            return ["" if v != v else fmt % v for v in values.tolist()]
+            wide = values.astype(np.float64, copy=False)
+            return ["" if v != v else fmt % v for v in wide.tolist()]
         if dtype.kind in "iu":
             return [str(v) for v in values.tolist()]
         if dtype.kind == "b":

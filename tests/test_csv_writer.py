@@ -36,6 +36,18 @@ def test_random_floats_match_pandas():
     assert csv_text(df) == _pandas(df)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float16])
+def test_random_narrow_floats_match_pandas(dtype):
+    # the detections' snr is float32: it must take the fast path and give pandas' bytes
+    rng = np.random.default_rng(4)
+    v = rng.standard_normal(5000) * 10.0 ** rng.integers(-40, 38, 5000)
+    v[rng.random(5000) < 0.1] = np.nan
+    v[:4] = [np.inf, -np.inf, 1e-45, -0.0]
+    with np.errstate(over="ignore"):
+        df = pd.DataFrame({"a": v.astype(dtype), "i": np.arange(5000)})
+    assert csv_text(df) == _pandas(df)
+
+
 @pytest.mark.parametrize(
     "df",
     [
