@@ -14,6 +14,11 @@ does, the 2 counts the two poles, and ``rho`` is the density of other bundles ar
 bodies (per µm², at least one per search disc). Without an orientation the angle is
 uniform (``1 / (2 pi |P|)``).
 
+0. **Merged bundles split.** A bundle detection more than ``split_merged_ratio`` times
+   its track's running median intensity (:data:`SPLIT_WINDOW_FRAMES`) is two bundles
+   seen as one blob; it is replaced by the two halves of its ellipse, and each body
+   chooses between them as between any bundles (:func:`split_merged_bundles`;
+   ``flag_split``, ``green_track_id`` the blob's track).
 1. **Prior of |P| per recording.** A physics prior (wrapped ~0.5 µm; attached from body
    half-length, out of focus, to body half-length + half the longest bundle, in focus)
    is refined by the |P| of the recording's *unambiguous* pairs (one candidate on each
@@ -56,6 +61,7 @@ import pandas as pd
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
+from ._halves import half_offsets
 from ._schema import require_columns
 from .params import PairParams
 
@@ -78,6 +84,7 @@ PAIRED_COLUMNS = [
     "flag_y_um",
     "pair_ambiguous",
     "flag_interpolated",
+    "flag_split",
 ]
 
 PRIOR_BIN_UM = 0.1
@@ -192,7 +199,9 @@ def measure_prior(p_len_um: np.ndarray, params: PairParams) -> LengthPrior:
 
 def _clean(tracks: pd.DataFrame, what: str) -> pd.DataFrame:
     require_columns(tracks, _TRACK_COLS, what)
-    extra = [c for c in ("orientation_deg", "intensity", "area_px") if c in tracks.columns]
+    extra = [
+        c for c in ("orientation_deg", "intensity", "area_px", "major_um") if c in tracks.columns
+    ]
     out = tracks[_TRACK_COLS + extra].dropna(subset=_TRACK_COLS)
     out = out.drop_duplicates(["track_id", "frame"]).reset_index(drop=True)
     return out.astype({"track_id": np.int64, "frame": np.int64})
@@ -363,6 +372,82 @@ def merged_bundle(
         q = pd.MultiIndex.from_arrays([green_id[has], frame[has]])
         out[has] = level.reindex(q).to_numpy() > ratio
     return out
+
+
+#: Window (frames) of the running median a bundle's intensity is compared with before it
+#: is split as two merged bundles: ~1 s, longer than the merges (a wrapped cell's bundle
+#: lying on a passing neighbour's stays merged for 20-40 frames), short of bleaching.
+SPLIT_WINDOW_FRAMES = 101
+#: A half follows the same side of its track's merge over gaps of up to this many frames.
+SPLIT_SIDE_GAP_FRAMES = 3
+
+
+def split_merged_bundles(green: pd.DataFrame, *, ratio: float) -> tuple[pd.DataFrame, int]:
+    """Replace each bundle detection far brighter than its track's usual by its two halves.
+
+    Two bundles that touch or overlap are one blob of about twice the integrated
+    intensity, centred between them; neither cell's pointing vector should end there.
+    Where a bundle track's ``intensity`` exceeds ``ratio`` x its running median over
+    :data:`SPLIT_WINDOW_FRAMES` frames, the row is replaced by the two halves of its
+    second-moment ellipse (:func:`bacttrack._halves.half_offsets`: centres ``0.83 x
+    major / 4`` either side along the major axis, half the intensity), and each body
+    then chooses between the halves as between any bundles. Each half gets a track id
+    of its own (``first_id + 2 x parent_id + side``), the side kept from frame to frame
+    by nearness, so that the track term and the co-occurrence count treat each half of
+    a merge as one bundle.
+
+    Parameters
+    ----------
+    green : DataFrame
+        Cleaned bundle tracks: ``track_id, frame, x_um, y_um, intensity, major_um,
+        orientation_deg`` (without the last three nothing is split).
+    ratio : float
+        Intensity ratio above which a detection counts as two bundles; 0 disables.
+
+    Returns
+    -------
+    green : DataFrame
+        The tracks with every such row replaced by two.
+    first_id : int
+        The smallest half id (larger than every original id); ``-1`` when nothing was
+        split. A half id ``h`` belongs to the track ``(h - first_id) // 2``.
+    """
+    need = {"intensity", "major_um", "orientation_deg"}
+    if ratio <= 0 or not len(green) or not need <= set(green.columns):
+        return green, -1
+    g = green.sort_values(["track_id", "frame"], kind="stable").reset_index(drop=True)
+    ref = _running_median(g, "track_id", "intensity", SPLIT_WINDOW_FRAMES).to_numpy()
+    sel = np.flatnonzero(g["intensity"].to_numpy(float) > ratio * ref)
+    sel = sel[np.isfinite(g["major_um"].to_numpy(float)[sel])]
+    sel = sel[np.isfinite(g["orientation_deg"].to_numpy(float)[sel])]
+    if not len(sel):
+        return green, -1
+    a = g.iloc[sel]
+    dx, dy = half_offsets(a["major_um"].to_numpy(float), a["orientation_deg"].to_numpy(float))
+    x, y = a["x_um"].to_numpy(float), a["y_um"].to_numpy(float)
+    tid, fr = a["track_id"].to_numpy(), a["frame"].to_numpy()
+    # orientation is defined modulo 180 degrees: keep each side on the half nearest the
+    # same side in the track's previous split frame
+    for i in range(1, len(a)):
+        if tid[i] == tid[i - 1] and fr[i] - fr[i - 1] <= SPLIT_SIDE_GAP_FRAMES:
+            px, py = x[i - 1] + dx[i - 1], y[i - 1] + dy[i - 1]
+            if np.hypot(x[i] - dx[i] - px, y[i] - dy[i] - py) < np.hypot(
+                x[i] + dx[i] - px, y[i] + dy[i] - py
+            ):
+                dx[i], dy[i] = -dx[i], -dy[i]
+    first_id = int(g["track_id"].max()) + 1
+    halves = []
+    for side, sign in ((0, 1.0), (1, -1.0)):
+        h = a.copy()
+        h["track_id"] = first_id + 2 * tid + side
+        h["x_um"], h["y_um"] = x + sign * dx, y + sign * dy
+        h["intensity"] = a["intensity"].to_numpy(float) / 2.0
+        h["major_um"] = a["major_um"].to_numpy(float) / 2.0
+        halves.append(h)
+    keep = np.ones(len(g), dtype=bool)
+    keep[sel] = False
+    out = pd.concat([g[keep], *halves], ignore_index=True)
+    return out.sort_values(["frame", "track_id"], kind="stable").reset_index(drop=True), first_id
 
 
 CELL_MERGE_WINDOW_FRAMES = 51  # ~0.5 s: longer than most merges, short of focus drifts
@@ -585,6 +670,7 @@ def _empty_paired() -> pd.DataFrame:
             "flag_y_um": np.empty(0),
             "pair_ambiguous": np.empty(0, dtype=bool),
             "flag_interpolated": np.empty(0, dtype=bool),
+            "flag_split": np.empty(0, dtype=bool),
         }
     )
 
@@ -634,12 +720,15 @@ def pair_tracks(
         <NA> where unpaired), ``flag_x_um``, ``flag_y_um`` (NaN where unpaired),
         ``pair_ambiguous`` (bool), ``flag_interpolated`` (bool: bundle interpolated over
         a detector dropout of at most ``fill_gap_frames``, or carried in the body's frame
-        over an unpaired stretch of at most ``carry_gap_frames``).
+        over an unpaired stretch of at most ``carry_gap_frames``), ``flag_split`` (bool:
+        the bundle is one half of a blob split as two merged bundles).
     info : dict
         Only with ``return_info``.
     """
     red = _clean(red_tracks, "red tracks")
-    green = _clean(green_tracks, "green tracks")
+    green, first_half_id = split_merged_bundles(
+        _clean(green_tracks, "green tracks"), ratio=params.split_merged_ratio
+    )
     if len(red) == 0:
         out = _empty_paired()
         return (
@@ -737,8 +826,21 @@ def pair_tracks(
             agree_um=params.carry_agree_um,
             held=held,
         )
+    out = _parent_ids(out, first_half_id)
     if return_info:
         return out, _info(
             prior, n, out["flag_x_um"].notna().to_numpy(), out["pair_ambiguous"].to_numpy()
         )
     return out
+
+
+def _parent_ids(out: pd.DataFrame, first_half_id: int) -> pd.DataFrame:
+    """``flag_split`` where a half of a split blob was paired; half ids back to the
+    bundle track they came from (the ``track_id`` of the green tracks table)."""
+    gid = out["green_track_id"]
+    if first_half_id < 0:
+        return out.assign(flag_split=np.zeros(len(out), dtype=bool))
+    half = (gid >= first_half_id).fillna(False).to_numpy(bool)
+    parent = gid.copy()
+    parent[half] = (gid[half] - first_half_id) // 2
+    return out.assign(green_track_id=parent, flag_split=half)

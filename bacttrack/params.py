@@ -392,6 +392,10 @@ class PairParams(_Params):
     # same body (a merge that is a bundle track of its own); 0 disables. 1.6 trades about
     # 1-1.5 points of paired frames for +0.4-0.7 points of own bundle (docs/validation.md)
     cell_merged_intensity_ratio: float = 0.0
+    # split a bundle detection this much brighter than its track's running median (101
+    # frames) into the two halves of its ellipse, one per merged bundle, before the
+    # assignment (flag_split); 0 disables
+    split_merged_ratio: float = 1.6
     # interpolate a paired bundle over detector dropouts up to this long; 0 disables
     fill_gap_frames: int = 2
     # carry the bundle over longer unpaired stretches in the body's frame (P turned with
@@ -411,6 +415,11 @@ class PairParams(_Params):
         _check(self.carry_gap_frames >= 0, "carry_gap_frames", "must be >= 0 (0 disables)")
         _check(self.carry_agree_um > 0, "carry_agree_um", "must be > 0 (µm)")
         _check(self.merged_body_ratio >= 0, "merged_body_ratio", "must be >= 0 (0 disables)")
+        _check(
+            self.split_merged_ratio == 0 or self.split_merged_ratio > 1,
+            "split_merged_ratio",
+            "must be > 1 (a blob brighter than one bundle), or 0 to disable",
+        )
         _check(
             self.cell_merged_intensity_ratio >= 0,
             "cell_merged_intensity_ratio",

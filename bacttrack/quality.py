@@ -123,7 +123,8 @@ def quality_check(
     ----------
     frames : pandas.DataFrame
         The final ``frames`` table (``cell_id, frame, x_um, y_um, flag_x_um, p_len_um``;
-        ``pair_ambiguous`` and ``flag_interpolated`` are used when present).
+        ``pair_ambiguous``, ``flag_interpolated`` and ``flag_split`` are used when
+        present).
     field_um : (height, width), optional
         Field of view in µm (default: the extent of the positions).
     last_frame : int, optional
@@ -137,8 +138,9 @@ def quality_check(
     figures : dict
         For ``summary.json`` (``quality`` section): ``cell_frames``, ``cells``,
         ``paired_fraction``, ``p_len_quantiles_um``, ``fragments``,
-        ``fragments_per_1000``, ``ambiguous_fraction``, ``interpolated_fraction`` and the
-        ``ranges`` checked.
+        ``fragments_per_1000``, ``ambiguous_fraction``, ``interpolated_fraction``,
+        ``split_fraction`` (paired frames whose bundle is half of a split merged blob; no
+        range is checked) and the ``ranges`` checked.
     warnings : list of str
         One line per figure outside its range (empty when all are within).
     """
@@ -166,6 +168,7 @@ def quality_check(
         if "flag_interpolated" in frames
         else false
     )
+    split = frames["flag_split"].fillna(False).astype(bool) if "flag_split" in frames else false
     figures: dict[str, Any] = {
         "cell_frames": n,
         "cells": int(frames["cell_id"].nunique()) if n else 0,
@@ -175,6 +178,7 @@ def quality_check(
         "fragments_per_1000": 1000.0 * len(ends) / n if n else float("nan"),
         "ambiguous_fraction": _share(amb, paired),
         "interpolated_fraction": _share(interp, paired),
+        "split_fraction": _share(split, paired),
         "ranges": {
             "min_paired_fraction": MIN_PAIRED_FRACTION,
             "max_median_p_um": MAX_MEDIAN_P_UM,

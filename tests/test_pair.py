@@ -444,3 +444,106 @@ def test_carry_parameters_are_validated():
         PairParams(carry_gap_frames=-1)
     with pytest.raises(ValueError, match="carry_agree_um"):
         PairParams(carry_agree_um=0.0)
+
+
+# --------------------------------------------------------------------------- merged blobs
+
+
+def test_split_merged_bundles_halves_keep_their_side():
+    """A track twice as bright for 20 frames is split there into two halves 0.83 x major / 4
+    either side along the major axis; each half keeps its side although the orientation
+    flips between +89 and -89 degrees (the same axis)."""
+    from bacttrack.pair import split_merged_bundles
+
+    n = 100
+    green = pd.DataFrame(
+        {
+            "track_id": 7,
+            "frame": np.arange(n),
+            "x_um": 10.0,
+            "y_um": np.linspace(0.0, 5.0, n),
+            "intensity": 1000.0,
+            "major_um": 2.4,
+            "orientation_deg": 0.0,
+        }
+    )
+    blob = green.frame.between(40, 59)
+    green.loc[blob, "intensity"] = 2000.0
+    green.loc[blob, "major_um"] = 4.0
+    green.loc[blob, "orientation_deg"] = np.where(green.frame[blob] % 2, 89.0, -89.0)
+    out, first = split_merged_bundles(green, ratio=1.6)
+    assert first == 8
+    assert len(out) == n + 20
+    whole = out[out.track_id == 7]
+    assert set(whole.frame) == set(range(40)) | set(range(60, n))
+    halves = out[out.track_id >= first]
+    assert set(halves.track_id) == {first + 14, first + 15}  # first + 2 x parent + side
+    off = 0.83 * 4.0 / 4.0
+    for _, h in halves.groupby("track_id"):
+        y_rel = h["y_um"].to_numpy() - green.loc[blob, "y_um"].to_numpy()
+        assert np.allclose(np.abs(y_rel), off * np.sin(np.radians(89.0)))
+        assert len(np.unique(np.sign(y_rel))) == 1  # always the same side
+        assert np.allclose(h["intensity"], 1000.0)
+    assert split_merged_bundles(green, ratio=0.0) == (green, -1)
+    assert split_merged_bundles(green.drop(columns="major_um"), ratio=1.6)[1] == -1
+    with pytest.raises(ValueError, match="split_merged_ratio"):
+        PairParams(split_merged_ratio=0.8)
+
+
+def wrapped_beside_pull(*, seed: int):
+    """A wrapped cell 0 (bundle 50, 0.45 µm off its centre) swimming beside cell 1 (bundle
+    51, 2.9 µm behind), the two bundles 2.05 µm apart. In frames 30-69 they are one blob
+    carried by track 50: midway, twice as bright, its major axis along the line joining
+    them and as long as puts its halves on them."""
+    rng = np.random.default_rng(seed)
+    cells = [
+        (
+            0,
+            50,
+            *cell_tracks((0.0, 0.0), (0.0, 20.0), (0.0, 0.45), 100, rng=rng, noise=(0.03, 0.05)),
+        ),
+        (
+            1,
+            51,
+            *cell_tracks((4.9, -0.9), (0.0, 20.0), (2.9, 0.0), 100, rng=rng, noise=(0.03, 0.05)),
+        ),
+    ]
+    red, green = tables(cells)
+    red = with_axis(red, cells, rng)
+    green["intensity"], green["major_um"], green["orientation_deg"] = 1000.0, 2.4, 0.0
+    b0, b1 = (green.track_id == t for t in (50, 51))
+    f = green.frame.between(30, 69)
+    mid = (
+        green.loc[b0 & f, ["x_um", "y_um"]].to_numpy()
+        + green.loc[b1 & f, ["x_um", "y_um"]].to_numpy()
+    ) / 2
+    sep = np.hypot(2.0, 0.45)
+    green.loc[b0 & f, ["x_um", "y_um"]] = mid
+    green.loc[b0 & f, "intensity"] = 2000.0
+    green.loc[b0 & f, "major_um"] = 4.0 * sep / 2.0 / 0.83
+    green.loc[b0 & f, "orientation_deg"] = np.degrees(np.arctan2(-0.45, 2.0))
+    green = green[~(b1 & f)].reset_index(drop=True)
+    truth = {c: (rid, frame, bundle) for c, (rid, _g, frame, _b, bundle) in enumerate(cells)}
+    return red, green, truth
+
+
+def test_merged_blob_split_gives_each_cell_its_own_half():
+    red, green, truth = wrapped_beside_pull(seed=41)
+    out = pair_tracks(red, green, params=PARAMS)
+    assert list(out.columns) == PAIRED_COLUMNS
+    for c, (_rid, _frame, bundle) in truth.items():
+        rows = out[(out.cell_id == c) & out.frame.between(30, 69)].set_index("frame")
+        assert rows["flag_split"].all()
+        assert (rows["green_track_id"] == 50).all()  # the track the blob belongs to
+        err = np.hypot(rows["flag_x_um"] - bundle[30:70, 0], rows["flag_y_um"] - bundle[30:70, 1])
+        assert err.max() < 0.3
+    p0 = out[(out.cell_id == 0) & out.frame.between(30, 69)]
+    p_len = np.hypot(p0.x_um - p0.flag_x_um, p0.y_um - p0.flag_y_um)
+    assert (p_len < 1.1).all()  # still wrapped by the paper's threshold
+    assert not out.loc[~out.frame.between(30, 69), "flag_split"].any()
+    # without the split cell 0 has the blob's centre (|P| up to 1.2 µm) or nothing
+    plain = pair_tracks(red, green, params=PARAMS.replace(split_merged_ratio=0.0))
+    q0 = plain[(plain.cell_id == 0) & plain.frame.between(30, 69)]
+    bundle0 = truth[0][2][30:70]
+    q_err = np.hypot(q0.flag_x_um - bundle0[:, 0], q0.flag_y_um - bundle0[:, 1])
+    assert (q_err.isna() | (q_err > 0.3)).mean() > 0.8 and not plain["flag_split"].any()

@@ -101,6 +101,17 @@ def test_ambiguous_and_interpolated_shares():
     assert not any("interpolated" in w for w in quality_check(f, field_um=FIELD_UM)[1])
 
 
+def test_split_share_among_paired_frames():
+    f = frames_table()
+    assert quality_check(f, field_um=FIELD_UM)[0]["split_fraction"] == 0.0  # no column
+    f["flag_split"] = False
+    f.loc[f.index[:100], "flag_split"] = True  # 5 % of the paired frames
+    f.loc[f.index[-50:], ["flag_x_um", "p_len_um"]] = np.nan  # unpaired: not counted
+    f.loc[f.index[-50:], "flag_split"] = True
+    paired = int(f["flag_x_um"].notna().sum())
+    assert quality_check(f, field_um=FIELD_UM)[0]["split_fraction"] == pytest.approx(100 / paired)
+
+
 def test_pairing_info_passed_through_and_empty_table():
     info = {"n_unambiguous_pairs": 12, "p_len_quantiles_um": {"q50": 2.9}}
     figs, _ = quality_check(frames_table(), pairing=info)

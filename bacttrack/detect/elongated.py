@@ -15,12 +15,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from .._halves import HALF_OFFSET_SIGMA, half_offsets
 from . import settings
 
-# Centroid of one half of an elongated object, in units of its axial standard deviation
-# sigma = major / 4: sqrt(2 / pi) = 0.80 for a Gaussian profile, sqrt(3) / 2 = 0.87 for a
-# uniform one; a blurred streak lies between the two.
-HALF_OFFSET_SIGMA = 0.83
+__all__ = ["HALF_OFFSET_SIGMA", "split_elongated"]
 
 
 def split_elongated(
@@ -58,9 +56,7 @@ def split_elongated(
     if not long.any():
         return det
     a = det[long]
-    theta = np.radians(a["orientation_deg"].to_numpy(float))
-    off_um = HALF_OFFSET_SIGMA * a["major_um"].to_numpy(float) / 4.0
-    dx, dy = off_um * np.cos(theta), off_um * np.sin(theta)
+    dx, dy = half_offsets(a["major_um"].to_numpy(float), a["orientation_deg"].to_numpy(float))
     halves = []
     for sign in (-1.0, 1.0):
         h = a.copy()
