@@ -235,8 +235,12 @@ class DetectParams(_Params):
     threshold_sigma: float = 4.0
     # hysteresis: regions grow from the seeds above threshold_sigma down to this level
     low_threshold_sigma: float = 2.0
-    min_area_px: int = 12
-    max_area_px: int = 2000
+    # region area limits in µm², so that they hold at any pixel size (12 and 2000 px at
+    # the default 6.5 / 60 µm/px); min_area_px / max_area_px, when set, replace them in pixels
+    min_area_um2: float = 0.1407
+    max_area_um2: float = 23.48
+    min_area_px: int | None = None
+    max_area_px: int | None = None
     # objects centred closer than this to the border are dropped (cut objects have
     # biased centres); None: half of object_length_um
     edge_margin_um: float | None = None
@@ -266,10 +270,23 @@ class DetectParams(_Params):
             "must be > 0 (capped at threshold_sigma)",
         )
         _check(
-            0 < self.min_area_px <= self.max_area_px,
-            "min_area_px",
-            "must be > 0 and <= max_area_px",
+            0 < self.min_area_um2 <= self.max_area_um2,
+            "min_area_um2",
+            "must be > 0 and <= max_area_um2",
         )
+        for name in ("min_area_px", "max_area_px"):
+            v = getattr(self, name)
+            _check(v is None or v > 0, name, "must be > 0 pixels, or null to use the µm² limit")
+        if self.min_area_px is not None and self.max_area_px is not None:
+            _check(self.min_area_px <= self.max_area_px, "min_area_px", "must be <= max_area_px")
+
+    def area_limits_px(self, pixel_size_um: float) -> tuple[float, float]:
+        """(min, max) region area in pixels at ``pixel_size_um``: the µm² limits, or the
+        pixel counts where those are set."""
+        px2 = pixel_size_um**2
+        lo = self.min_area_px if self.min_area_px is not None else self.min_area_um2 / px2
+        hi = self.max_area_px if self.max_area_px is not None else self.max_area_um2 / px2
+        return float(lo), float(hi)
         _check(self.chunk_frames >= 1, "chunk_frames", "must be >= 1")
         if self.split_length_factor is not None:
             _check(

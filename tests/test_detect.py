@@ -265,6 +265,38 @@ def test_synth_bundle_rmse(scene):
     assert rmse <= BUNDLE_RMSE_UM
 
 
+@pytest.mark.parametrize("pixel_size_um", [0.05, 0.15])
+def test_objects_are_found_at_any_pixel_size(pixel_size_um):
+    """Area limits are physical: at 0.05 µm/px a bundle covers ~4500 px, more than the old
+    fixed 2000 px limit, and at 0.15 µm/px a body ~140 px; both channels still find them."""
+    field_um = 30.0
+    n = int(round(field_um / pixel_size_um))
+    rec = synth.draw_recording(
+        n_cells=6, shape=(n, n), n_frames=20, pixel_size_um=pixel_size_um, seed=5
+    )
+    for ch, params, cols in (
+        (0, DetectParams.red(), ("x_um", "y_um")),
+        (1, DetectParams.green(), ("flag_x_um", "flag_y_um")),
+    ):
+        det = detect_channel(rec.stack[:, ch], params=params, pixel_size_um=pixel_size_um)
+        recall, _, _, _ = _accuracy(rec, det, *cols)
+        assert recall >= 0.9, (ch, recall)
+
+
+def test_area_limits_follow_the_pixel_size():
+    p = DetectParams.green()
+    lo, hi = p.area_limits_px(6.5 / 60.0)
+    assert 11 < lo <= 12 and 2000 <= hi < 2001  # the former pixel limits at the default size
+    lo2, hi2 = p.area_limits_px(6.5 / 120.0)
+    assert lo2 == pytest.approx(4 * lo) and hi2 == pytest.approx(4 * hi)
+    assert p.replace(max_area_px=500).area_limits_px(0.05) == (
+        pytest.approx(lo2 * (6.5 / 120 / 0.05) ** 2),
+        500.0,
+    )
+    with pytest.raises(ValueError, match="max_area_um2"):
+        DetectParams(min_area_um2=5.0, max_area_um2=1.0)
+
+
 def test_module_constants_documented():
     assert 0 < detect.settings.CENTROID_FRACTION < 1 and 0 < detect.settings.SPLIT_DEPTH < 1
 

@@ -77,7 +77,16 @@ def _detect_chunk(
     for sel in _batches(bcrops, gap):
         canvas, owner, origin = _mosaic(resid, bcrops[sel], gap)
         part = _measure_mosaic(
-            canvas, owner, origin, bcrops[sel], raw, hot, model, params=params, sigma=sigma
+            canvas,
+            owner,
+            origin,
+            bcrops[sel],
+            raw,
+            hot,
+            model,
+            params=params,
+            sigma=sigma,
+            area_px=params.area_limits_px(pixel_size_um),
         )
         part["crop"] = sel[part["crop"]]
         parts.append(part)

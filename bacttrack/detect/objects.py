@@ -389,6 +389,7 @@ def _measure_mosaic(
     *,
     params: DetectParams,
     sigma: float,
+    area_px: tuple[float, float],
 ) -> dict[str, np.ndarray]:
     """Filter, threshold, label and measure one (binned) mosaic; image coordinates out.
 
@@ -414,8 +415,8 @@ def _measure_mosaic(
         owner,
         high=params.threshold_sigma * fs,
         low=low,
-        min_area=params.min_area_px / b**2,
-        max_area=params.max_area_px / b**2,
+        min_area=area_px[0] / b**2,
+        max_area=area_px[1] / b**2,
         split_size=2 * int(round(sigma)) + 1,
     )
     n = len(peak)
