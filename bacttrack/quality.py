@@ -36,7 +36,11 @@ paired 0.86-0.95, fragments <= 2.4 per 1000, ambiguous <= 2.4 %, interpolated 1.
 P carried over up to 30 frames, ``pair.carry_gap_frames``; seeds 0-2, 39 strict scenes):
 paired 0.88-0.98, fragments <= 4.0 per 1000, ambiguous <= 3.0 %, interpolated 0.5-9.7 %,
 median |P| 2.38-3.19 µm; none warns. Crowded, seed 0: interpolated 13.6 % at 120 cells
-per 512² and 18 % at 150, which warn.
+per 512² and 18 % at 150, which warn. And for 0.2.0.dev3 (merged bundles split,
+``pair.split_merged_ratio`` 1.6; seeds 0-2, 39 strict scenes): paired 0.89-0.98,
+fragments <= 4.0 per 1000, ambiguous <= 3.4 %, interpolated 0.4-8.8 %, median |P|
+2.38-3.19 µm, none warns; split bundles 0.1-8.1 % of the paired frames (means 2-7 % per
+condition; crowded 6-7.5 %) -> ``MAX_SPLIT_FRACTION`` = 0.12.
 """
 
 from __future__ import annotations
@@ -56,6 +60,7 @@ MAX_P95_UM = 4.8
 MAX_FRAGMENTS_PER_1000 = 20.0
 MAX_AMBIGUOUS_FRACTION = 0.08
 MAX_INTERPOLATED_FRACTION = 0.12
+MAX_SPLIT_FRACTION = 0.12
 # an end this close to the field's edge is a cell leaving the field, not a lost track
 BORDER_UM = 2.0
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -139,8 +144,8 @@ def quality_check(
         For ``summary.json`` (``quality`` section): ``cell_frames``, ``cells``,
         ``paired_fraction``, ``p_len_quantiles_um``, ``fragments``,
         ``fragments_per_1000``, ``ambiguous_fraction``, ``interpolated_fraction``,
-        ``split_fraction`` (paired frames whose bundle is half of a split merged blob; no
-        range is checked) and the ``ranges`` checked.
+        ``split_fraction`` (paired frames whose bundle is half of a split merged blob)
+        and the ``ranges`` checked.
     warnings : list of str
         One line per figure outside its range (empty when all are within).
     """
@@ -186,6 +191,7 @@ def quality_check(
             "max_fragments_per_1000": MAX_FRAGMENTS_PER_1000,
             "max_ambiguous_fraction": MAX_AMBIGUOUS_FRACTION,
             "max_interpolated_fraction": MAX_INTERPOLATED_FRACTION,
+            "max_split_fraction": MAX_SPLIT_FRACTION,
         },
     }
     if pairing:
@@ -235,5 +241,12 @@ def _warnings(f: dict[str, Any]) -> list[str]:
             f"quality: {f['interpolated_fraction']:.0%} of bundle positions are interpolated "
             f"or carried over gaps (validated <= {MAX_INTERPOLATED_FRACTION:.0%}): the green "
             "signal is weak or bundles merge; check the green detection"
+        )
+    if np.isfinite(f["split_fraction"]) and f["split_fraction"] > MAX_SPLIT_FRACTION:
+        out.append(
+            f"quality: {f['split_fraction']:.0%} of bundle positions are halves of blobs split "
+            f"as two merged bundles (validated <= {MAX_SPLIT_FRACTION:.0%}): bundles touch "
+            "often (a crowded field) or their brightness jumps (focus); P of those frames is "
+            "less certain ([pair] split_merged_ratio)"
         )
     return out

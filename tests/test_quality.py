@@ -109,7 +109,11 @@ def test_split_share_among_paired_frames():
     f.loc[f.index[-50:], ["flag_x_um", "p_len_um"]] = np.nan  # unpaired: not counted
     f.loc[f.index[-50:], "flag_split"] = True
     paired = int(f["flag_x_um"].notna().sum())
-    assert quality_check(f, field_um=FIELD_UM)[0]["split_fraction"] == pytest.approx(100 / paired)
+    figs, warns = quality_check(f, field_um=FIELD_UM)
+    assert figs["split_fraction"] == pytest.approx(100 / paired)
+    assert not any("split" in w for w in warns)
+    f.loc[f.index[:300], "flag_split"] = True  # 15 %: above the suite's 8 %
+    assert any("split" in w for w in quality_check(f, field_um=FIELD_UM)[1])
 
 
 def test_pairing_info_passed_through_and_empty_table():

@@ -174,6 +174,7 @@ def score(name: str, seed: int, data: dict, params: PipelineParams, baseline: bo
         "q_frag": qf["fragments_per_1000"],
         "q_amb": qf["ambiguous_fraction"],
         "q_interp": qf["interpolated_fraction"],
+        "q_split": qf["split_fraction"],
         "q_warn": len(warns),
         "unamb_p50": info.get("p_len_quantiles_um", {}).get("q50", np.nan),
         "analysis_s": wall,
