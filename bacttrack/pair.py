@@ -199,9 +199,8 @@ def measure_prior(p_len_um: np.ndarray, params: PairParams) -> LengthPrior:
 
 def _clean(tracks: pd.DataFrame, what: str) -> pd.DataFrame:
     require_columns(tracks, _TRACK_COLS, what)
-    extra = [
-        c for c in ("orientation_deg", "intensity", "area_px", "major_um") if c in tracks.columns
-    ]
+    wanted = ("orientation_deg", "intensity", "area_px", "major_um", "minor_um")
+    extra = [c for c in wanted if c in tracks.columns]
     out = tracks[_TRACK_COLS + extra].dropna(subset=_TRACK_COLS)
     out = out.drop_duplicates(["track_id", "frame"]).reset_index(drop=True)
     return out.astype({"track_id": np.int64, "frame": np.int64})
@@ -227,7 +226,8 @@ def _candidates(red: pd.DataFrame, green: pd.DataFrame, params: PairParams) -> _
     sdm = cKDTree(r3).sparse_distance_matrix(cKDTree(g3), radius, output_type="ndarray")
     ri, gj, d = sdm["i"].astype(np.int64), sdm["j"].astype(np.int64), sdm["v"]
     rho = _bundle_density(ri, len(red), radius)
-    geo = np.full(len(ri), -np.log(2.0 * np.pi) - np.log(np.maximum(d, 0.3)))
+    uniform = -np.log(2.0 * np.pi) - np.log(np.maximum(d, 0.3))
+    geo = uniform
     on_axis = np.ones(len(ri), dtype=bool)
     if "orientation_deg" in red.columns and len(ri):
         a = np.radians(red["orientation_deg"].to_numpy(float)[ri])
@@ -237,7 +237,17 @@ def _candidates(red: pd.DataFrame, green: pd.DataFrame, params: PairParams) -> _
         sig = np.hypot(AXIS_SIGMA_UM, d * np.radians(params.axis_sigma_deg))
         axis_ll = -0.5 * (off / sig) ** 2 - np.log(sig * np.sqrt(2 * np.pi)) - np.log(2.0)
         known = np.isfinite(off)
-        geo = np.where(known, params.axis_weight * axis_ll + (1 - params.axis_weight) * geo, geo)
+        # a mixture of the axis model and a uniform angle, weighted by how well the body's
+        # shape gives its axis: none for a round blob (two touching bodies, a tilted or
+        # defocused cell), axis_weight from axis_full_aspect x as long as wide
+        w = np.full(len(ri), params.axis_weight)
+        if {"major_um", "minor_um"} <= set(red.columns) and params.axis_full_aspect > 1:
+            aspect = (red["major_um"].to_numpy(float) / red["minor_um"].to_numpy(float))[ri]
+            trust = np.clip((aspect - 1.0) / (params.axis_full_aspect - 1.0), 0.0, 1.0)
+            w = np.where(np.isfinite(trust), w * trust, w)
+        with np.errstate(divide="ignore"):
+            mixed = np.logaddexp(np.log(w) + axis_ll, np.log1p(-w) + uniform)
+        geo = np.where(known, mixed, uniform)
         on_axis = ~known | (off <= 2.0 * sig)
     geo = geo - np.log(rho)
     deg_r = np.bincount(ri, minlength=len(red))

@@ -279,6 +279,13 @@ class DetectParams(_Params):
             _check(v is None or v > 0, name, "must be > 0 pixels, or null to use the µm² limit")
         if self.min_area_px is not None and self.max_area_px is not None:
             _check(self.min_area_px <= self.max_area_px, "min_area_px", "must be <= max_area_px")
+        _check(self.chunk_frames >= 1, "chunk_frames", "must be >= 1")
+        if self.split_length_factor is not None:
+            _check(
+                self.split_length_factor > 1,
+                "split_length_factor",
+                "must be > 1 (a multiple of the median object length) or null",
+            )
 
     def area_limits_px(self, pixel_size_um: float) -> tuple[float, float]:
         """(min, max) region area in pixels at ``pixel_size_um``: the µm² limits, or the
@@ -287,13 +294,6 @@ class DetectParams(_Params):
         lo = self.min_area_px if self.min_area_px is not None else self.min_area_um2 / px2
         hi = self.max_area_px if self.max_area_px is not None else self.max_area_um2 / px2
         return float(lo), float(hi)
-        _check(self.chunk_frames >= 1, "chunk_frames", "must be >= 1")
-        if self.split_length_factor is not None:
-            _check(
-                self.split_length_factor > 1,
-                "split_length_factor",
-                "must be > 1 (a multiple of the median object length) or null",
-            )
 
     @classmethod
     def red(cls, **changes: Any) -> DetectParams:
@@ -389,8 +389,11 @@ class PairParams(_Params):
     prior_pseudo_pairs: int = 100
     # angle error of the body axis (orientation_deg) feeding the across-axis spread
     axis_sigma_deg: float = 12.0
-    # weight (0..1) of the body-axis model against a uniform angle around the body
+    # weight (0..1) of the body-axis model against a uniform angle around the body (a
+    # mixture of the two densities), reached by bodies at least axis_full_aspect x as long
+    # as wide; rounder bodies give their axis less weight, a round one none
     axis_weight: float = 1.0
+    axis_full_aspect: float = 1.6
     min_log_ratio: float = 0.0  # a pair needs a log-likelihood ratio above this
     track_window_frames: int = 10  # ± frames of the track-consistency term
     track_weight: float = 1.0  # 0 disables the smoothing over the cell's track
@@ -451,6 +454,11 @@ class PairParams(_Params):
         _check(self.prior_pseudo_pairs >= 1, "prior_pseudo_pairs", "must be >= 1")
         _check(self.axis_sigma_deg > 0, "axis_sigma_deg", "must be > 0 (degrees)")
         _check(0 <= self.axis_weight <= 1, "axis_weight", "must be within [0, 1]")
+        _check(
+            self.axis_full_aspect >= 1,
+            "axis_full_aspect",
+            "must be >= 1 (major / minor axis; 1 trusts every body's axis fully)",
+        )
         _check(self.track_window_frames >= 1, "track_window_frames", "must be >= 1")
         _check(self.track_weight >= 0, "track_weight", "must be >= 0 (0 disables)")
         _check(self.track_passes >= 1, "track_passes", "must be >= 1")

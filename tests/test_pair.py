@@ -547,3 +547,42 @@ def test_merged_blob_split_gives_each_cell_its_own_half():
     bundle0 = truth[0][2][30:70]
     q_err = np.hypot(q0.flag_x_um - bundle0[:, 0], q0.flag_y_um - bundle0[:, 1])
     assert (q_err.isna() | (q_err > 0.3)).mean() > 0.8 and not plain["flag_split"].any()
+
+
+# --------------------------------------------------------------------------- body axis
+
+
+def lone_swimmer(*, axis_error_deg: float, major_um: float, minor_um: float, seed: int = 3):
+    """One push cell (bundle 2.9 µm behind) whose measured body axis is off by
+    ``axis_error_deg``, detected with the given shape."""
+    rng = np.random.default_rng(seed)
+    cells = [(0, 70, *cell_tracks((0.0, 0.0), (20.0, 0.0), (2.9, 0.0), 60, rng=rng))]
+    red, green = tables(cells)
+    red = with_axis(red, cells, rng, sigma_deg=3.0)
+    red["orientation_deg"] += axis_error_deg
+    red["major_um"], red["minor_um"] = major_um, minor_um
+    return red, green
+
+
+def test_a_round_body_does_not_veto_its_bundle_by_its_axis():
+    """A round blob's orientation says nothing (two touching bodies, a tilted cell): its
+    bundle pairs whatever the blob's axis; a rod's axis still counts."""
+    red, green = lone_swimmer(axis_error_deg=80.0, major_um=1.0, minor_um=0.95)
+    assert pair_tracks(red, green, params=PARAMS)["green_track_id"].notna().mean() > 0.95
+    trusting = PARAMS.replace(axis_full_aspect=1.0)  # every axis trusted: vetoed
+    assert pair_tracks(red, green, params=trusting)["green_track_id"].notna().mean() < 0.05
+    rod, green = lone_swimmer(axis_error_deg=80.0, major_um=2.2, minor_um=0.9)
+    # a second rod 2.9 µm from the bundle too, its axis pointing at it: it takes the bundle
+    other = rod.assign(
+        track_id=1,
+        x_um=green["x_um"].to_numpy(),
+        y_um=green["y_um"].to_numpy() + 2.9,
+        orientation_deg=90.0,
+    )
+    two = pd.concat([rod, other]).sort_values(["frame", "track_id"], ignore_index=True)
+    out = pair_tracks(two, green, params=PARAMS)
+    gid = out["green_track_id"].fillna(-1)
+    assert (gid[out.cell_id == 1] == 70).mean() > 0.95
+    assert (gid[out.cell_id == 0] == -1).mean() > 0.95
+    with pytest.raises(ValueError, match="axis_full_aspect"):
+        PairParams(axis_full_aspect=0.5)
