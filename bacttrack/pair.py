@@ -12,7 +12,10 @@ body-bundle distance |P|, ``d_axis`` the bundle's distance from the body's long 
 axis, a wrapped one sits on the body), ``sigma`` grows with |P| as the orientation error
 does, the 2 counts the two poles, and ``rho`` is the density of other bundles around the
 bodies (per µm², at least one per search disc). Without an orientation the angle is
-uniform (``1 / (2 pi |P|)``).
+uniform (``1 / (2 pi |P|)``); with one, the axis density is mixed with that uniform one,
+the axis weighing ``axis_weight`` for a body ``axis_full_aspect`` times as long as wide
+or more and less for rounder ones, nothing for a round blob (two touching bodies, a tilted
+or defocused cell), whose measured orientation means nothing.
 
 0. **Merged bundles split.** A bundle detection more than ``split_merged_ratio`` times
    its track's running median intensity (:data:`SPLIT_WINDOW_FRAMES`) is two bundles
