@@ -430,7 +430,8 @@ def split_merged_bundles(green: pd.DataFrame, *, ratio: float) -> tuple[pd.DataF
         return green, -1
     g = green.sort_values(["track_id", "frame"], kind="stable").reset_index(drop=True)
     ref = _running_median(g, "track_id", "intensity", SPLIT_WINDOW_FRAMES).to_numpy()
-    sel = np.flatnonzero(g["intensity"].to_numpy(float) > ratio * ref)
+    # a track whose median is not positive (background-level objects) has no "twice"
+    sel = np.flatnonzero((g["intensity"].to_numpy(float) > ratio * ref) & (ref > 0))
     sel = sel[np.isfinite(g["major_um"].to_numpy(float)[sel])]
     sel = sel[np.isfinite(g["orientation_deg"].to_numpy(float)[sel])]
     if not len(sel):

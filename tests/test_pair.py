@@ -485,6 +485,8 @@ def test_split_merged_bundles_halves_keep_their_side():
         assert len(np.unique(np.sign(y_rel))) == 1  # always the same side
         assert np.allclose(h["intensity"], 1000.0)
     assert split_merged_bundles(green, ratio=0.0) == (green, -1)
+    faint = green.assign(intensity=np.where(blob, 5.0, 0.0))  # median 0: nothing is "twice"
+    assert split_merged_bundles(faint, ratio=1.6)[1] == -1
     assert split_merged_bundles(green.drop(columns="major_um"), ratio=1.6)[1] == -1
     with pytest.raises(ValueError, match="split_merged_ratio"):
         PairParams(split_merged_ratio=0.8)
