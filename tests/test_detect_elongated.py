@@ -67,6 +67,23 @@ def test_a_large_round_blob_is_not_two_bundles():
     assert len(out) == len(det) and (out.frame == 3).sum() == 1
 
 
+def test_round_objects_do_not_lower_the_reference():
+    """Wrapped bundles are round and short; with them in the median, single attached
+    bundles of 4.5-5 µm were taken for two. The reference is the median streak."""
+    rng = np.random.default_rng(9)
+    rounds = table(120, major_um=2.3).assign(minor_um=1.8)  # wrapped-like, not streaks
+    singles = table(100).assign(major_um=rng.uniform(2.8, 5.0, 100))  # one bundle each
+    pair = table(3, major_um=8.0, frame=1)  # two bundles end to end
+    det = pd.concat([rounds, singles, pair], ignore_index=True).sort_values(
+        "frame", kind="stable", ignore_index=True
+    )
+    all_median = float(np.median(det.major_um))
+    assert (singles.major_um > 1.6 * all_median).sum() > 10  # what the old reference split
+    out = split_elongated(det, factor=1.6, pixel_size_um=PX)
+    assert len(out) == len(det) + 3  # the three pairs only
+    assert (out.frame == 1).sum() == 6
+
+
 def test_nothing_split_without_a_factor_or_enough_objects():
     det = pd.concat([table(80), table(1, major_um=9.0, frame=1)], ignore_index=True)
     assert split_elongated(det, factor=None, pixel_size_um=PX) is det
