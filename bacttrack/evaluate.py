@@ -299,6 +299,32 @@ def _matched_frames(frames: pd.DataFrame, truth: pd.DataFrame, max_dist_um: floa
     return out.merge(t[keep], on=["frame", "truth_cell"], how="left")
 
 
+def bundle_position_scores(mf: pd.DataFrame, *, near_um: float = 0.5) -> dict[str, float]:
+    """Accuracy of the paired bundle's position in matched frames.
+
+    ``bundle_error_median_um``: median distance of the paired bundle from the cell's true
+    bundle centre; ``bundle_within_0_5um``: the share of paired frames where it lies within
+    ``near_um``; ``p_len_error_median_um``: median | |P| - true |P| |. Over the rows of
+    ``mf`` (:func:`_matched_frames`) that have a bundle.
+    """
+    p = mf[mf["flag_x_um"].notna()]
+    if not len(p):
+        nan = float("nan")
+        return {
+            "bundle_error_median_um": nan,
+            "bundle_within_0_5um": nan,
+            "p_len_error_median_um": nan,
+        }
+    err = np.hypot(p["flag_x_um"] - p["tflag_x_um"], p["flag_y_um"] - p["tflag_y_um"])
+    p_len = np.hypot(p["x_um"] - p["flag_x_um"], p["y_um"] - p["flag_y_um"])
+    true_len = np.hypot(p["tx_um"] - p["tflag_x_um"], p["ty_um"] - p["tflag_y_um"])
+    return {
+        "bundle_error_median_um": float(np.median(err)),
+        "bundle_within_0_5um": float((err <= near_um).mean()),
+        "p_len_error_median_um": float(np.median(np.abs(p_len - true_len))),
+    }
+
+
 def own_bundle_fraction(mf: pd.DataFrame, truth: pd.DataFrame) -> float:
     """Of paired matched frames, the fraction whose bundle is the cell's own (nearest truth)."""
     p = mf[mf["flag_x_um"].notna()]
@@ -484,6 +510,8 @@ def score_analysis(
         ``max_dist_um``), ``paired_fraction`` (in-focus matched cell-frames with a bundle
         partner), ``own_bundle`` (of those paired, the frames with the cell's own bundle;
         ``own_bundle_all``: over every paired matched frame, out of focus too),
+        ``bundle_error_median_um``, ``bundle_within_0_5um`` and ``p_len_error_median_um``
+        (where the paired bundle lies, same frames; :func:`bundle_position_scores`),
         ``frame_accuracy`` (per-frame mode over paired in-focus frames), ``run_accuracy``
         (label of runs >= ``min_run_frames`` vs the true mode of most of their frames),
         ``swaps_per_1000``, ``fragments_per_1000``, ``identity_per_1000`` (their sum, per
@@ -515,6 +543,9 @@ def score_analysis(
         # own bundle over the frames the paired fraction and frame labels are scored on
         # (in focus, bundle inside the field); over every paired frame as own_bundle_all
         "own_bundle": own_bundle_fraction(focus, truth),
+        # where the paired bundle lies: P's own accuracy, which frame labels hide (a bundle
+        # split in two still gives the right label with a P 0.8 µm short)
+        **bundle_position_scores(focus),
         "own_bundle_all": modes["own_bundle"],
         "frame_accuracy": modes["frame_accuracy"],
         "run_accuracy": modes["run_accuracy"],

@@ -98,6 +98,8 @@ def test_scorer_gives_full_marks_to_the_truth(scene):
     assert s["body_recall"] == 1.0 and s["paired_fraction"] == 1.0
     assert s["own_bundle"] == 1.0 and s["frame_accuracy"] == 1.0 and s["run_accuracy"] == 1.0
     assert s["identity_per_1000"] == 0.0
+    assert s["bundle_error_median_um"] == 0.0 and s["bundle_within_0_5um"] == 1.0
+    assert s["p_len_error_median_um"] == pytest.approx(0.0, abs=1e-9)
     assert s["run_share_max_diff_pp"] == pytest.approx(0.0, abs=1e-9)
     assert s["n_runs_truth"] >= 10
     checks = evaluate.check_targets(s, "strict")
@@ -121,6 +123,12 @@ def test_scorer_counts_spoiled_answers(scene):
     assert evaluate.score_analysis(_Result(f2, res.runs), scene.frames)[
         "paired_fraction"
     ] == pytest.approx(0.5, abs=0.05)
+    # every bundle 0.8 µm off along x: labels untouched, the position figures see it
+    f4 = res.frames.copy()
+    f4["flag_x_um"] += 0.8
+    s4 = evaluate.score_analysis(_Result(f4, res.runs), scene.frames)
+    assert s4["bundle_error_median_um"] == pytest.approx(0.8, abs=1e-6)
+    assert s4["bundle_within_0_5um"] == 0.0 and s4["p_len_error_median_um"] > 0.1
     # every cell's track split in two: one fragment per cell seen on both sides
     f3 = res.frames.copy()
     late = f3["frame"] >= 30
