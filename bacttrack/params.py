@@ -246,8 +246,8 @@ class DetectParams(_Params):
     edge_margin_um: float | None = None
     chunk_frames: int = 64  # frames processed at once (bounds memory)
     tile_skip: bool = True  # skip tiles with no signal in a cheap first pass
-    # an object longer than this x the recording's median major axis is two objects end
-    # to end, split in halves (detect.elongated); None: never (the red default)
+    # a streak longer than this x the recording's median streak (major axis >= 2 x minor)
+    # is two objects end to end, split in halves (detect.elongated); None: never (red)
     split_length_factor: float | None = None
 
     def validate(self) -> None:
@@ -303,15 +303,15 @@ class DetectParams(_Params):
     def green(cls, **changes: Any) -> DetectParams:
         # the rotating helix (radius 0.35 µm, 3.5 µm long) blurs to a ~1.2 µm wide smear
         # a bundle cut by the border still marks its cell's side: keep it closer to the edge
-        # bundle lengths vary ~±25 % from cell to cell and a major axis is measured to ~8 %:
-        # a single bundle stays below ~1.45 x the median; 1.6 x leaves a margin, while two
-        # bundles end to end measure 1.7-2 x
+        # a streak longer than 1.45 x the recording's median streak is two bundles end to
+        # end (cells in file, common in flow); single bundles of 2.5-5 µm stay below it in
+        # all but ~4 % of frames (docs/validation.md)
         return cls.from_dict(
             {
                 "object_length_um": 3.0,
                 "object_width_um": 1.2,
                 "edge_margin_um": 0.6,
-                "split_length_factor": 1.6,
+                "split_length_factor": 1.45,
                 **changes,
             }
         )

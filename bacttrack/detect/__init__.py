@@ -42,8 +42,8 @@ The chunks of frames (``DetectParams.chunk_frames``, never crossing a background
 are independent given their block's model, so :func:`detect_channel` hands them and the
 block models to a thread pool (``threads``, every core by default) and joins the results
 in frame order: the same detections, byte for byte, for any number of threads. Last,
-objects far longer than the recording's median (``split_length_factor``, the green
-default: two bundles end to end) are replaced by their two halves
+streaks far longer than the recording's median streak (``split_length_factor``, the
+green default: two bundles end to end) are replaced by their two halves
 (:func:`~bacttrack.detect.elongated.split_elongated`), over the whole table at once.
 
 Layout: :mod:`.background` (steps 1-3, :func:`block_model`), :mod:`.filter` (the matched
