@@ -37,10 +37,11 @@ P carried over up to 30 frames, ``pair.carry_gap_frames``; seeds 0-2, 39 strict 
 paired 0.88-0.98, fragments <= 4.0 per 1000, ambiguous <= 3.0 %, interpolated 0.5-9.7 %,
 median |P| 2.38-3.19 µm; none warns. Crowded, seed 0: interpolated 13.6 % at 120 cells
 per 512² and 18 % at 150, which warn. And for 0.2.0.dev3 (merged bundles split,
-``pair.split_merged_ratio`` 1.6; seeds 0-2, 39 strict scenes): paired 0.89-0.98,
-fragments <= 4.0 per 1000, ambiguous <= 3.4 %, interpolated 0.4-8.8 %, median |P|
-2.38-3.19 µm, none warns; split bundles 0.1-8.1 % of the paired frames (means 2-7 % per
-condition; crowded 6-7.5 %) -> ``MAX_SPLIT_FRACTION`` = 0.12.
+``pair.split_merged_ratio`` 1.6, the shape-weighted body axis, the median-streak length
+split; seeds 0-2, 39 strict scenes): paired 0.90-0.98, fragments <= 4.0 per 1000,
+ambiguous <= 3.5 %, interpolated 0.4-7.7 %, median |P| 2.37-3.19 µm, none warns; split
+bundles 0.2-7.4 % of the paired frames (crowded, seed 0: 7.4 % and 5.3 %) ->
+``MAX_SPLIT_FRACTION`` = 0.12.
 """
 
 from __future__ import annotations
