@@ -265,22 +265,31 @@ def test_synth_bundle_rmse(scene):
     assert rmse <= BUNDLE_RMSE_UM
 
 
-@pytest.mark.parametrize("pixel_size_um", [0.05, 0.15])
-def test_objects_are_found_at_any_pixel_size(pixel_size_um):
-    """Area limits are physical: at 0.05 µm/px a bundle covers ~4500 px, more than the old
-    fixed 2000 px limit, and at 0.15 µm/px a body ~140 px; both channels still find them."""
-    field_um = 30.0
-    n = int(round(field_um / pixel_size_um))
+def _recalls(pixel_size_um: float) -> list[float]:
+    """Body and bundle recall of a 30 µm field of 6 cells drawn at ``pixel_size_um``."""
+    n = int(round(30.0 / pixel_size_um))
     rec = synth.draw_recording(
         n_cells=6, shape=(n, n), n_frames=20, pixel_size_um=pixel_size_um, seed=5
     )
+    out = []
     for ch, params, cols in (
         (0, DetectParams.red(), ("x_um", "y_um")),
         (1, DetectParams.green(), ("flag_x_um", "flag_y_um")),
     ):
         det = detect_channel(rec.stack[:, ch], params=params, pixel_size_um=pixel_size_um)
-        recall, _, _, _ = _accuracy(rec, det, *cols)
-        assert recall >= 0.9, (ch, recall)
+        out.append(_accuracy(rec, det, *cols)[0])
+    return out
+
+
+@pytest.mark.parametrize("pixel_size_um", [0.05, 0.15])
+def test_objects_are_found_at_any_pixel_size(pixel_size_um):
+    """Area limits are physical: at 0.05 µm/px a bundle covers ~4500 px, more than the old
+    fixed 2000 px limit (which kept 23 of 132 green detections there), and at 0.15 µm/px a
+    body ~140 px; both channels find as much as at the setup's 0.1083 µm/px (body 1.00,
+    bundle 0.87 in this small scene), within 3 points."""
+    here, default = _recalls(pixel_size_um), _recalls(6.5 / 60.0)
+    for ch in (0, 1):
+        assert here[ch] >= default[ch] - 0.03 and here[ch] >= 0.8, (ch, here, default)
 
 
 def test_area_limits_follow_the_pixel_size():
