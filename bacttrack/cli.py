@@ -238,7 +238,7 @@ def _channel_tables(stack, red, green, params, config_file, out_dir, quiet, *, l
     command = "track" if link else "detect"
     with output_dir(out_dir, inputs=[stack, red, green, config_file], command=command) as tmp:
         rec = open_recording(stack, red, green, params)
-        dets, trks, timings = track_channels(rec, params, progress=report, link=link)
+        dets, trks, timings, _ = track_channels(rec, params, progress=report, link=link)
         tables = (
             {f"tracks_{c}": _order(t, TRACK_COLUMNS, None) for c, t in trks.items()}
             if link

@@ -195,8 +195,18 @@ class StackParams(_Params):
     # cores one recording uses (detection runs in frame chunks on a thread pool);
     # None: all cores. Outputs are identical for any value.
     threads: int | None = None
+    # fraction of the green signal that shows in the red channel (the bundle dye's tail
+    # through the red filter), taken out before bodies are detected; None: measured per
+    # recording and taken out when clearly present (bacttrack.detect.unmix); 0: off
+    green_bleed_through: float | None = None
 
     def validate(self) -> None:
+        if self.green_bleed_through is not None:
+            _check(
+                0 <= self.green_bleed_through <= 0.5,
+                "green_bleed_through",
+                "must be in [0, 0.5] (a fraction of the green signal; 0 turns it off)",
+            )
         if self.threads is not None:
             _check(self.threads >= 1, "threads", "must be >= 1 (or left out for all cores)")
         if self.pixel_size_um is not None:

@@ -156,7 +156,7 @@ def track_channels(
     link: bool = True,
     worker: Any = None,
     reopen: dict[str, Any] | None = None,
-) -> tuple[dict, dict, dict[str, float]]:
+) -> tuple[dict, dict, dict[str, float], dict[str, Any]]:
     """Detect and link every channel present, the two channels in parallel.
 
     The channels run side by side in threads, or, given the run's ``worker``
@@ -166,9 +166,30 @@ def track_channels(
     tables are the same; a worker that fails leaves its channel to this process. A slot
     waiting to start its figure worker starts it when the first channel is detected.
 
-    Returns ``(detections, tracks, timings)`` keyed by ``"red"`` / ``"green"``.
+    Bodies are detected in the red channel with the green light that bleeds into it
+    taken out (:func:`bacttrack.detect.unmix.bleed_correction`, ``stack.green_bleed_through``).
+
+    Returns ``(detections, tracks, timings, bleed)``: the first three keyed by ``"red"`` /
+    ``"green"``, ``bleed`` the bleed-through measure (empty for one channel).
     """
-    jobs = {"red": (recording.red, params.detect_red)}
+    red, bleed, t_bleed = recording.red, {}, {}
+    if recording.green is not None:
+        from .detect.unmix import bleed_correction
+
+        t0 = time.perf_counter()
+        red, bleed = bleed_correction(
+            recording.red,
+            recording.green,
+            fraction=params.stack.green_bleed_through,
+            pixel_size_um=recording.pixel_size_um,
+        )
+        t_bleed["bleed_through"] = time.perf_counter() - t0
+        if bleed.get("applied"):
+            progress(
+                f"green light in the red channel: {100 * bleed['applied']:.1f} % of the "
+                f"green signal taken out before bodies are detected ({bleed['source']})"
+            )
+    jobs = {"red": (red, params.detect_red)}
     if recording.green is not None:
         jobs["green"] = (recording.green, params.detect_green)
     kw = dict(
@@ -215,7 +236,7 @@ def track_channels(
     dets = {ch: r[0] for ch, r in results.items()}
     trks = {ch: r[1] for ch, r in results.items()}
     timings = {f"{stage}_{ch}": t for ch, r in results.items() for stage, t in r[2].items()}
-    return dets, trks, timings
+    return dets, trks, {**t_bleed, **timings}, bleed
 
 
 def _every_tenth(channel: str, progress: Progress) -> Callable[[int, int], None]:
@@ -344,7 +365,7 @@ def analyse(
         )
     fps = recording.fps
     predictive = (drift.vx_um_s, drift.vy_um_s) if params.link.predictive else None
-    _, trks, t_track = track_channels(
+    _, trks, t_track, bleed = track_channels(
         recording,
         params,
         drift_um_s=predictive,
@@ -384,7 +405,7 @@ def analyse(
         )
     frames = _order(frames, FRAME_COLUMNS, fps)
     runs = _order(runs, RUN_COLUMNS, None)
-    quality = timer("quality", _quality, frames, recording, pairing)
+    quality = timer("quality", _quality, frames, recording, pairing, bleed)
     tables: dict[str, pd.DataFrame] = {}
     if with_stats:
         from .stats import compute_stats
@@ -412,7 +433,9 @@ def analyse(
     )
 
 
-def _quality(frames: pd.DataFrame, recording: Any, pairing: dict[str, Any]) -> dict[str, Any]:
+def _quality(
+    frames: pd.DataFrame, recording: Any, pairing: dict[str, Any], bleed: dict[str, Any]
+) -> dict[str, Any]:
     """The self-check of :mod:`bacttrack.quality`; each warning also goes to stderr."""
     from .quality import quality_check
 
@@ -423,6 +446,7 @@ def _quality(frames: pd.DataFrame, recording: Any, pairing: dict[str, Any]) -> d
         field_um=((ny - 1) * ps, (nx - 1) * ps),
         last_frame=recording.n_frames - 1,
         pairing=pairing or None,
+        bleed=bleed or None,
     )
     for line in warnings:
         warn(line)

@@ -122,6 +122,7 @@ def quality_check(
     field_um: tuple[float, float] | None = None,
     last_frame: int | None = None,
     pairing: dict[str, Any] | None = None,
+    bleed: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], list[str]]:
     """Quality figures of one analysis and warnings where they leave the validated range.
 
@@ -138,6 +139,10 @@ def quality_check(
     pairing : dict, optional
         The info dict of :func:`bacttrack.pair.pair_tracks` (``return_info=True``); its
         |P| distribution of the unambiguous pairs is passed through.
+    bleed : dict, optional
+        The bleed-through measure of :func:`bacttrack.detect.unmix.bleed_correction`;
+        passed through as ``green_in_red`` (no warning: an estimate too unclean to apply
+        is as often a body under every bundle as green light in the red channel).
 
     Returns
     -------
@@ -198,6 +203,8 @@ def quality_check(
     if pairing:
         figures["unambiguous_pairs"] = pairing.get("n_unambiguous_pairs")
         figures["unambiguous_p_len_quantiles_um"] = pairing.get("p_len_quantiles_um")
+    if bleed:
+        figures["green_in_red"] = dict(bleed)
     return figures, _warnings(figures)
 
 

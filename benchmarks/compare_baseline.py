@@ -42,7 +42,7 @@ KEYS = (
 def evaluate_scene(tif: Path, rec, drift: Drift, params: PipelineParams) -> pd.DataFrame:
     recording = open_input(tif)
     pred = (drift.vx_um_s, drift.vy_um_s)
-    _, trks, _ = track_channels(recording, params, drift_um_s=pred)
+    _, trks, _, _ = track_channels(recording, params, drift_um_s=pred)
     fps = recording.fps
     rows = {}
     # notebook: greedy first match + frame-to-frame velocity
