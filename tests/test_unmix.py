@@ -125,6 +125,12 @@ def test_unmixed_channel_reads_like_a_stack():
         UnmixedChannel(red, green[:, :4], 0.1, 0.0)
 
 
+def test_empty_recording_gives_no_estimate():
+    empty = np.zeros((0, 16, 16), np.uint16)
+    stack, info = bleed_correction(empty, empty, fraction=None, pixel_size_um=0.1083)
+    assert stack is empty and info["applied"] == 0 and np.isnan(info["estimate"])
+
+
 def test_given_and_off(bled):
     _, red, green = bled
     stack, info = bleed_correction(red, green, fraction=0.0, pixel_size_um=0.1083)

@@ -12,9 +12,9 @@ background model).
 bright bundle pixels of a sample of frames, red is regressed on green while pixels with
 more red than the fit allows (a body under the bundle) are left out, again and again, so
 the fit rests on bundle pixels with no body beneath. Where every bundle lies on a body
-(wrapped cells only) that lower envelope is the body's and not the bleed's; the
-residuals of the kept pixels then spread wider than the red channel's noise, and the
-estimate is not used (``residual_ratio``).
+(wrapped cells only) that lower envelope is the body's and not the bleed's; the fit
+then keeps fewer of the pixels and their residuals spread wider than the red channel's
+noise, and the estimate is not used (``kept_share``, ``residual_ratio``).
 """
 
 from __future__ import annotations
@@ -84,18 +84,22 @@ def estimate_bleed_through(
     n_sample : int
         Frames looked at, spread evenly over the recording.
     pixel_size_um : float
-        µm per pixel: pixels are summed in blocks of about 0.2 µm for the fit and 0.4 µm
-        for choosing the bundle pixels, whatever the pixel.
+        µm per pixel: pixels are summed in blocks of about ``BIN_UM`` (0.3 µm) for the
+        fit and twice that for choosing the bundle pixels, whatever the pixel.
 
     Returns
     -------
     dict
         ``fraction`` (k, NaN when too few bundle pixels were seen), ``pixels`` (bundle
-        pixels used, in 0.2 µm blocks), ``kept_share`` (of them, the share the final fit
+        pixels used, in ``BIN_UM`` blocks), ``kept_share`` (of them, the share the final fit
         kept) and ``residual_ratio`` (robust spread of the kept residuals over the red
         noise; about 1 when the red under the bundles is noise plus bleed).
     """
     n = len(red)
+    out = {"fraction": float("nan"), "pixels": 0, "kept_share": float("nan")}
+    out["residual_ratio"] = float("nan")
+    if n == 0:
+        return out
     idx = np.unique(np.linspace(0, n - 1, min(n_sample, n)).round().astype(int))
     ys, xs = _crop(tuple(red.shape[1:]))
     b = max(1, int(round(BIN_UM / pixel_size_um)))
@@ -122,8 +126,7 @@ def estimate_bleed_through(
     g -= np.median(g[quiet])
     sel &= g > 0
     x, y = g[sel].astype(np.float64), r[sel].astype(np.float64)
-    out = {"fraction": float("nan"), "pixels": int(x.size), "kept_share": float("nan")}
-    out["residual_ratio"] = float("nan")
+    out["pixels"] = int(x.size)
     if x.size < MIN_PIXELS:
         return out
     k = float(np.median(y / x))
