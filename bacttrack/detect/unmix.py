@@ -153,9 +153,9 @@ def estimate_bleed_through(
 class UnmixedChannel:
     """The red channel with ``fraction`` x the green channel taken out, read lazily.
 
-    ``stack[key]`` reads both channels and returns ``red - fraction * green + offset``
-    as float32 (``offset`` = fraction x the green background, so the counts stay
-    positive); ``len``, ``shape``, ``ndim`` as the red channel.
+    ``stack[key]`` reads both channels and returns ``red - fraction * (green - offset)``
+    as float32 (``offset``: the green background level, so the red counts stay where
+    they were); ``len``, ``shape``, ``ndim`` as the red channel.
     """
 
     def __init__(self, red: Any, green: Any, fraction: float, offset: float) -> None:
@@ -217,8 +217,8 @@ def bleed_correction(
         info = {"source": "given", "applied": float(fraction)}
     if info["applied"] == 0:
         return red, info
-    n = len(green)
-    idx = np.unique(np.linspace(0, n - 1, min(SAMPLE_FRAMES, n)).round().astype(int))
+    # the level only keeps the counts positive (the red background model takes up any
+    # constant), so the middle frame's median does; no second pass over the sample
     ys, xs = _crop(tuple(green.shape[1:]))
-    offset = float(np.median([np.median(np.asarray(green[int(i)])[ys, xs]) for i in idx]))
+    offset = float(np.median(np.asarray(green[len(green) // 2])[ys, xs]))
     return UnmixedChannel(red, green, info["applied"], offset), info
