@@ -222,10 +222,13 @@ def drift(stack, red, green, params, config_file, out_path, quiet):
     )
 
 
-def _channels_summary(rec, params, timings, counts) -> dict[str, Any]:
+def _channels_summary(rec, params, timings, counts, bleed) -> dict[str, Any]:
     from .pipeline import provenance
 
-    return {**provenance(rec, params), "counts": counts, "wall_time_s": timings}
+    out = {**provenance(rec, params), "counts": counts, "wall_time_s": timings}
+    if bleed:
+        out["green_in_red"] = bleed
+    return out
 
 
 def _channel_tables(stack, red, green, params, config_file, out_dir, quiet, *, link):
@@ -238,7 +241,7 @@ def _channel_tables(stack, red, green, params, config_file, out_dir, quiet, *, l
     command = "track" if link else "detect"
     with output_dir(out_dir, inputs=[stack, red, green, config_file], command=command) as tmp:
         rec = open_recording(stack, red, green, params)
-        dets, trks, timings, _ = track_channels(rec, params, progress=report, link=link)
+        dets, trks, timings, bleed = track_channels(rec, params, progress=report, link=link)
         tables = (
             {f"tracks_{c}": _order(t, TRACK_COLUMNS, None) for c, t in trks.items()}
             if link
@@ -250,7 +253,7 @@ def _channel_tables(stack, red, green, params, config_file, out_dir, quiet, *, l
         }
         for name, table in tables.items():
             write_csv(table, tmp / f"{name}.csv")
-        write_json(_channels_summary(rec, params, timings, counts), tmp / "summary.json")
+        write_json(_channels_summary(rec, params, timings, counts, bleed), tmp / "summary.json")
     report(", ".join(f"{n} {k.replace('_', ' ')}" for k, n in counts.items()) + f" -> {out_dir}")
 
 

@@ -230,7 +230,10 @@ def test_detect_track_split(runner, scene, tmp_path):
         "intensity",
         "area_px",
     ]
-    assert (tmp_path / "t" / "summary.json").exists()
+    summary = json.loads((tmp_path / "t" / "summary.json").read_text())
+    # the scene has no bleed-through: measured, nothing taken out
+    assert summary["green_in_red"]["source"] == "measured"
+    assert summary["green_in_red"]["applied"] == 0
     res = runner.invoke(
         main, ["split", str(scene / "swim.tif"), "--out", str(tmp_path / "s"), "-q"]
     )
