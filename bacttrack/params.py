@@ -259,6 +259,10 @@ class DetectParams(_Params):
     # a streak longer than this x the recording's median streak (major axis >= 2 x minor)
     # is two objects end to end, split in halves (detect.elongated); None: never (red)
     split_length_factor: float | None = None
+    # a blob with more than this x the area and the intensity of the recording's median
+    # single object, whose moments fit two of them, is two touching bodies, split
+    # (detect.merged); None: never (green)
+    split_area_factor: float | None = None
 
     def validate(self) -> None:
         _check(
@@ -296,6 +300,12 @@ class DetectParams(_Params):
                 "split_length_factor",
                 "must be > 1 (a multiple of the median object length) or null",
             )
+        if self.split_area_factor is not None:
+            _check(
+                self.split_area_factor > 1,
+                "split_area_factor",
+                "must be > 1 (a multiple of the median object's area and intensity) or null",
+            )
 
     def area_limits_px(self, pixel_size_um: float) -> tuple[float, float]:
         """(min, max) region area in pixels at ``pixel_size_um``: the µm² limits, or the
@@ -307,7 +317,16 @@ class DetectParams(_Params):
 
     @classmethod
     def red(cls, **changes: Any) -> DetectParams:
-        return cls.from_dict({"object_length_um": 2.2, "object_width_um": 0.9, **changes})
+        # two touching bodies read as one blob of ~1.6 x the area and ~2 x the intensity
+        # of a single one; under 1 % of single bodies reach 1.4 x both (docs/validation.md)
+        return cls.from_dict(
+            {
+                "object_length_um": 2.2,
+                "object_width_um": 0.9,
+                "split_area_factor": 1.4,
+                **changes,
+            }
+        )
 
     @classmethod
     def green(cls, **changes: Any) -> DetectParams:

@@ -144,7 +144,19 @@ def detect_and_link(
     if not link:
         return det, None, timer.seconds
     trk = timer("link", link_channel, det, params=link_params, fps=fps, drift_um_s=drift_um_s)
+    factor = getattr(detect_params, "split_area_factor", None)
+    if factor is not None:
+        trk = timer("merge_fill", _fill_merges, det, trk, factor, link_params)
     return det, trk, timer.seconds
+
+
+def _fill_merges(det: pd.DataFrame, trk: pd.DataFrame, factor: float, link_params: Any):
+    """The bodies of blobs of two touching cells, put back into their tracks."""
+    from .detect.merged import merged_body_halves
+    from .merge_fill import fill_merged_bodies
+
+    halves = merged_body_halves(det, factor=factor)
+    return fill_merged_bodies(trk, halves, min_frames=link_params.min_track_frames)
 
 
 def track_channels(

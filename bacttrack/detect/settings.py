@@ -51,3 +51,22 @@ CHUNK_PIXELS = 1 << 22
 # s, 150 cells 4.0 -> 3.5 s against 1.0; 1024 x 2048, 80 cells: unchanged, no frame is
 # that full). None: always the crops.
 DENSE_CROP_FRACTION = 0.6
+# Touching bodies (detect.merged): the single bodies that set the reference shape are the
+# objects of at most this many times the median area ...
+MERGED_SINGLE_AREA_FACTOR = 1.2
+# ... a blob is split only where its moments put the two centres at least twice this far
+# apart (closer, two bodies read as one slightly fat one) ...
+MERGED_MIN_HALF_SEP_UM = 0.3
+# ... and the two mirror solutions of an oblique blob count as one below this distance.
+MERGED_MIRROR_TOL_UM = 0.2
+# Bodies of the frame before (or after) farther than this from a half do not vote.
+MERGED_MIRROR_REACH_UM = 1.5
+# A blob is round (its moments do not say which way two bodies in it lie) below this
+# ratio of its second-moment eigenvalues; its bodies' axis is then taken from its motion
+# between this many frames before and after, ...
+MERGED_ROUND_RATIO = 1.5
+MERGED_MOTION_FRAMES = 5
+# ... counting the nearest object within this many µm per frame there, ...
+MERGED_MOTION_REACH_UM = 1.0
+# ... when it moved at least this far.
+MERGED_MIN_MOTION_UM = 0.5

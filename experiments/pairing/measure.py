@@ -35,8 +35,10 @@ import pandas as pd
 
 from bacttrack.detect import detect_channel
 from bacttrack.detect.elongated import split_elongated
+from bacttrack.detect.merged import merged_body_halves
 from bacttrack.drift import Drift
 from bacttrack.evaluate import score_analysis
+from bacttrack.merge_fill import fill_merged_bodies
 from bacttrack.modes import add_velocity, label_frames
 from bacttrack.params import PipelineParams
 from bacttrack.quality import quality_check
@@ -101,10 +103,13 @@ def scene(name: str, seed: int, size: int, frames: int, cache: Path) -> dict:
     data = {
         "truth": rec.frames,
         "runs": rec.runs,
+        # cached before the splits of touching bodies and of bundles in a line, which
+        # analyse_tables applies with its params
         "red": detect_channel(
-            rec.stack[:, 0], params=p.detect_red, pixel_size_um=rec.pixel_size_um
+            rec.stack[:, 0],
+            params=p.detect_red.replace(split_area_factor=None),
+            pixel_size_um=rec.pixel_size_um,
         ),
-        # cached before the length split, which analyse_tables applies with its params
         "green": detect_channel(
             rec.stack[:, 1],
             params=p.detect_green.replace(split_length_factor=None),
@@ -141,6 +146,9 @@ def analyse_tables(data: dict, params: PipelineParams, *, baseline: bool = False
         pixel_size_um=data["pixel_size_um"],
     )
     tr = link_mod.link_channel(data["red"], params=params.link, fps=fps, drift_um_s=dv)
+    if not baseline:
+        halves = merged_body_halves(data["red"], factor=params.detect_red.split_area_factor)
+        tr = fill_merged_bodies(tr, halves, min_frames=params.link.min_track_frames)
     tg = link_mod.link_channel(green, params=params.link, fps=fps, drift_um_s=dv)
     if baseline:
         paired, info = pair_mod.pair_tracks(tr, tg, params=pp), {}
