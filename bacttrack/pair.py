@@ -556,7 +556,7 @@ def pair_tracks(
     """
     red = _clean(red_tracks, "red tracks")
     green, first_half_id = split_merged_bundles(
-        _clean(green_tracks, "green tracks"), ratio=params.split_merged_ratio
+        _clean(green_tracks, "green tracks"), ratio=params.split_merged_ratio, bodies=red
     )
     if len(red) == 0:
         out = _empty_paired()

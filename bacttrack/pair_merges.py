@@ -67,6 +67,54 @@ def merged_bundle(
     return out
 
 
+#: Two bodies this close (µm, centre to centre) touch: their bundles may be one blob.
+TOUCH_UM = 1.6
+#: ... the blob nearest their midpoint is looked for this far (µm) from it.
+TOUCH_BUNDLE_UM = 4.5
+
+
+def _side_by_side(
+    g: pd.DataFrame, bodies: pd.DataFrame | None, ratio: float, *, exclude: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows of ``g`` (sorted by track, frame) that are the merged bundle of two touching
+    bodies, and their half offsets ``(body_lo - body_hi) / 2`` (lower track id first)."""
+    none = np.zeros(0, np.intp), np.zeros(0), np.zeros(0)
+    if bodies is None or len(bodies) < 2 or not len(g):
+        return none
+    inten = g["intensity"].to_numpy(float)
+    bright = inten > ratio * float(np.nanmedian(inten))
+    bright[exclude] = False
+    if not bright.any():
+        return none
+    gf = g["frame"].to_numpy()
+    gxy = g[["x_um", "y_um"]].to_numpy(float)
+    b = bodies.sort_values(["frame", "track_id"], kind="stable")
+    bf = b["frame"].to_numpy()
+    bxy = b[["x_um", "y_um"]].to_numpy(float)
+    bid = b["track_id"].to_numpy()
+    pts = np.column_stack([bxy, bf * (10.0 * TOUCH_BUNDLE_UM)])
+    pairs = cKDTree(pts).query_pairs(TOUCH_UM, output_type="ndarray")
+    if not len(pairs):
+        return none
+    i, j = pairs[:, 0], pairs[:, 1]
+    swap = bid[i] > bid[j]
+    i, j = np.where(swap, j, i), np.where(swap, i, j)
+    cand = np.flatnonzero(bright)
+    tree = cKDTree(np.column_stack([gxy[cand], gf[cand] * (10.0 * TOUCH_BUNDLE_UM)]))
+    mid = 0.5 * (pts[i] + pts[j])
+    d, k = tree.query(mid, distance_upper_bound=TOUCH_BUNDLE_UM)
+    hit = np.isfinite(d)
+    if not hit.any():
+        return none
+    rows = cand[k[hit]]
+    half = 0.5 * (bxy[i[hit]] - bxy[j[hit]])
+    # a blob nearest to two pairs is split for the nearer one
+    order = np.argsort(d[hit], kind="stable")
+    rows, half = rows[order], half[order]
+    _, first = np.unique(rows, return_index=True)
+    return rows[first], half[first, 0], half[first, 1]
+
+
 #: Window (frames) of the running median a bundle's intensity is compared with before it
 #: is split as two merged bundles: ~1 s, longer than the merges (a wrapped cell's bundle
 #: lying on a passing neighbour's stays merged for 20-40 frames), short of bleaching.
@@ -75,7 +123,9 @@ SPLIT_WINDOW_FRAMES = 101
 SPLIT_SIDE_GAP_FRAMES = 3
 
 
-def split_merged_bundles(green: pd.DataFrame, *, ratio: float) -> tuple[pd.DataFrame, int]:
+def split_merged_bundles(
+    green: pd.DataFrame, *, ratio: float, bodies: pd.DataFrame | None = None
+) -> tuple[pd.DataFrame, int]:
     """Replace each bundle detection far brighter than its track's usual by its two halves.
 
     Two bundles that touch or overlap are one blob of about twice the integrated
@@ -96,6 +146,14 @@ def split_merged_bundles(green: pd.DataFrame, *, ratio: float) -> tuple[pd.DataF
         orientation_deg`` (without the last three nothing is split).
     ratio : float
         Intensity ratio above which a detection counts as two bundles; 0 disables.
+    bodies : DataFrame, optional
+        Body tracks (``track_id, frame, x_um, y_um``). Two cells that swim side by side
+        the whole time have a merged bundle track of their own, never brighter than its
+        median: where two bodies lie within :data:`TOUCH_UM` of each other, the
+        detection nearest their midpoint (within :data:`TOUCH_BUNDLE_UM`) brighter than
+        ``ratio`` x the recording's median bundle is split too, its halves displaced
+        like the bodies (``centre +- (body_1 - body_2) / 2``): side by side, the two
+        bundles lie as the two bodies do.
 
     Returns
     -------
@@ -114,10 +172,16 @@ def split_merged_bundles(green: pd.DataFrame, *, ratio: float) -> tuple[pd.DataF
     sel = np.flatnonzero((g["intensity"].to_numpy(float) > ratio * ref) & (ref > 0))
     sel = sel[np.isfinite(g["major_um"].to_numpy(float)[sel])]
     sel = sel[np.isfinite(g["orientation_deg"].to_numpy(float)[sel])]
-    if not len(sel):
+    p_sel, p_dx, p_dy = _side_by_side(g, bodies, ratio, exclude=sel)
+    if not len(sel) and not len(p_sel):
         return green, -1
+    dx, dy = half_offsets(
+        g["major_um"].to_numpy(float)[sel], g["orientation_deg"].to_numpy(float)[sel]
+    )
+    order = np.argsort(np.r_[sel, p_sel], kind="stable")
+    sel = np.r_[sel, p_sel][order]
+    dx, dy = np.r_[dx, p_dx][order], np.r_[dy, p_dy][order]
     a = g.iloc[sel]
-    dx, dy = half_offsets(a["major_um"].to_numpy(float), a["orientation_deg"].to_numpy(float))
     x, y = a["x_um"].to_numpy(float), a["y_um"].to_numpy(float)
     tid, fr = a["track_id"].to_numpy(), a["frame"].to_numpy()
     # orientation is defined modulo 180 degrees: keep each side on the half nearest the
