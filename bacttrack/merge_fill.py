@@ -15,9 +15,12 @@ So the bodies go back after linking:
    is the hidden cell: B gets the body nearer that line, the blob's own track the other.
 2. **A cell never seen alone** (two cells swimming side by side all the time they are in
    view): a run of at least ``min_frames`` split blobs on one track (at most
-   ``max_gap_frames`` apart) that no track was bridged across becomes a new track; the
-   two bodies are handed on frame to frame so that each cell's last body, moved on with
-   the blob, is nearer its own. Blobs whose bodies lie end to end are
+   ``max_gap_frames`` apart) that no track was bridged across, and beside which no track
+   ends just before or starts just after it, becomes a new track; the two bodies are
+   handed on frame to frame so that each cell's last body, moved on with the blob, is
+   nearer its own. (Where a track does end or start beside the run, the merge bridging
+   has had its say; handing it the bodies put the wrong cell on it in about half the
+   runs of a crowded field.) Blobs whose bodies lie end to end are
    left whole here: a cell twice as long as the others (dividing, or filamentous) reads
    the same.
 """
@@ -178,13 +181,12 @@ def fill_merged_bodies(
     if assign_h:
         h = np.asarray(assign_h)
         new_rows.append(_move(out, halves, trow, h, np.asarray(assign_sign), np.asarray(assign_b)))
-    # 2. runs of split blobs on one track that no track was bridged across: the hidden
-    # cell's track ending just before the run (or starting just after it) goes on
-    # through it; with neither, the run becomes a track of its own
+    # 2. runs of split blobs on one track that no track was bridged across, and beside
+    # which no track ends just before or starts just after (the merge bridging's case):
+    # a cell never seen alone, given a track of its own
     next_id = int(tracks["track_id"].max()) + 1
     free = ~used & ~halves["end_to_end"].to_numpy(bool)
     ends = _track_ends(tracks)
-    taken: set[int] = set()
     for a in np.unique(owner[free]).tolist():
         k = np.flatnonzero(free & (owner == a))
         k = k[np.argsort(hf[k], kind="stable")]
@@ -193,21 +195,11 @@ def fill_merged_bodies(
         for run in np.split(k, breaks):
             if len(run) < min_frames:
                 continue
-            other, ref, backward = _neighbour(
-                ends, a, run, hf, bx, by, reach_um, max_gap_frames, taken
-            )
-            if other is None:
-                other, backward = next_id, False
-                ref = _own_ref(tracks, a, run, hf)
-                signs = -_hand_on(run, ref, bx, by, ex, ey)  # ref is A's: B takes the other
-                next_id += 1
-            else:
-                taken.add(other)
-                order = run[::-1] if backward else run
-                signs = _hand_on(order, ref, bx, by, ex, ey)
-                if backward:
-                    signs = signs[::-1]
-            new_rows.append(_move(out, halves, trow, run, signs, np.full(len(run), other)))
+            if _beside(ends, a, run, hf, bx, by, reach_um, max_gap_frames):
+                continue
+            signs = -_hand_on(run, _own_ref(tracks, a, run, hf), bx, by, ex, ey)
+            new_rows.append(_move(out, halves, trow, run, signs, np.full(len(run), next_id)))
+            next_id += 1
     if not new_rows:
         return tracks
     res = pd.concat([out, *new_rows], ignore_index=True)
@@ -234,25 +226,16 @@ def _track_ends(tracks: pd.DataFrame) -> pd.DataFrame:
     )
 
 
-def _neighbour(ends, a, run, hf, bx, by, reach_um, max_gap, taken):
-    """The hidden cell's track next to a run: (track, its position next to the run,
-    whether it comes after the run), or (None, None, False).
-
-    A track ending at most ``max_gap`` frames before the run within ``reach_um`` of the
-    run's first blob comes first; then one starting as soon after the run's last blob."""
+def _beside(ends, a, run, hf, bx, by, reach_um: float, max_gap: int) -> bool:
+    """Whether another track ends at most ``max_gap`` frames before the run within
+    ``reach_um`` of its first blob, or starts as soon after its last one."""
     h0, h1 = run[0], run[-1]
-    e = ends[(ends.index != a) & ~ends.index.isin(list(taken))]
+    e = ends[ends.index != a]
     before = e[(e["f_last"] < hf[h0]) & (e["f_last"] >= hf[h0] - max_gap)]
-    d = np.hypot(before["x_last"] - bx[h0], before["y_last"] - by[h0])
-    if (d <= reach_um).any():
-        t = d[d <= reach_um].idxmin()
-        return int(t), np.array([e.at[t, "x_last"], e.at[t, "y_last"]]), False
+    if (np.hypot(before["x_last"] - bx[h0], before["y_last"] - by[h0]) <= reach_um).any():
+        return True
     after = e[(e["f_first"] > hf[h1]) & (e["f_first"] <= hf[h1] + max_gap)]
-    d = np.hypot(after["x_first"] - bx[h1], after["y_first"] - by[h1])
-    if (d <= reach_um).any():
-        t = d[d <= reach_um].idxmin()
-        return int(t), np.array([e.at[t, "x_first"], e.at[t, "y_first"]]), True
-    return None, None, False
+    return bool((np.hypot(after["x_first"] - bx[h1], after["y_first"] - by[h1]) <= reach_um).any())
 
 
 def _own_ref(tracks: pd.DataFrame, a: int, run: np.ndarray, hf: np.ndarray):

@@ -111,9 +111,9 @@ def merged_body_halves(det: pd.DataFrame, *, factor: float | None) -> pd.DataFra
     if ref is None:
         return empty
     med_a, med_i, l1s, l2s = ref
-    big = (det["area_px"].to_numpy(float) > factor * med_a) & (
-        det["intensity"].to_numpy(float) > factor * med_i
-    )
+    area = det["area_px"].to_numpy(float)
+    big = (area > factor * med_a) & (det["intensity"].to_numpy(float) > factor * med_i)
+    big &= area <= settings.MERGED_MAX_AREA_FACTOR * med_a  # more than two bodies
     if not big.any():
         return empty
     cand = det[big]
@@ -145,8 +145,10 @@ def merged_body_halves(det: pd.DataFrame, *, factor: float | None) -> pd.DataFra
             "dx_um": cx,
             "dy_um": cy,
             "end_to_end": along,
-            "major_um": 4.0 * np.sqrt(np.clip(mean + diff, 0.0, None)),
-            "minor_um": 4.0 * np.sqrt(np.clip(mean - diff, 0.0, None)),
+            # a blob that fits the model loosely can leave a degenerate shape: never
+            # less than half the typical body's axes
+            "major_um": 4.0 * np.sqrt(np.maximum(mean + diff, 0.25 * l1s)),
+            "minor_um": 4.0 * np.sqrt(np.maximum(mean - diff, 0.25 * l2s)),
             "orientation_deg": np.where(ang <= -90, ang + 180, ang),
         }
     )

@@ -70,3 +70,6 @@ MERGED_MOTION_FRAMES = 5
 MERGED_MOTION_REACH_UM = 1.0
 # ... when it moved at least this far.
 MERGED_MIN_MOTION_UM = 0.5
+# A blob over this many times the median body's area holds more than two bodies: the
+# two-body model does not apply and it is left whole.
+MERGED_MAX_AREA_FACTOR = 2.4
