@@ -12,7 +12,10 @@ So the bodies go back after linking:
 
 1. **A bridged gap.** A track B with no row at the blob's frame, but rows before and
    after, whose straight line between them passes within ``reach_um`` of the blob,
-   is the hidden cell: B gets the body nearer that line, the blob's own track the other.
+   is the hidden cell: B gets the body nearer its prediction, the blob's own track the
+   other. Where two such tracks pass through a blob (the linker made the blob a track of
+   its own while both cells' tracks were bridged across it), each takes one body and the
+   blob's row is dropped.
 2. **A cell never seen alone** (two cells swimming side by side all the time they are in
    view): a run of at least ``min_frames`` split blobs on one track (at most
    ``max_gap_frames`` apart) that no track was bridged across, and beside which no track
@@ -56,7 +59,8 @@ def _bridged(
     halves: pd.DataFrame, owner: np.ndarray, gaps: pd.DataFrame, reach_um: float
 ) -> list[tuple[int, int]]:
     """(half index, gap index) for blobs a gap of another track passes within
-    ``reach_um`` of (its straight line); each blob and each gap-frame at most once,
+    ``reach_um`` of (its straight line); each gap-frame at most once and each blob at
+    most twice (both cells' tracks bridged across a blob that is a track of its own),
     nearest first."""
     cand = []
     hf = halves["frame"].to_numpy()
@@ -77,12 +81,13 @@ def _bridged(
         for j in np.flatnonzero(d <= reach_um).tolist():
             cand.append((float(d[j]), int(k[j]), gi))
     cand.sort()
-    used_h, used_gf = set(), set()
+    n_h: dict[int, int] = {}
+    used_gf = set()
     out = []
     for _, h, gi in cand:
-        if h in used_h or (gi, int(hf[h])) in used_gf:
+        if n_h.get(h, 0) >= 2 or (gi, int(hf[h])) in used_gf:
             continue
-        used_h.add(h)
+        n_h[h] = n_h.get(h, 0) + 1
         used_gf.add((gi, int(hf[h])))
         out.append((h, gi))
     return out
@@ -149,13 +154,15 @@ def fill_merged_bodies(
     # its prediction, where the two bodies differ clearly in that distance. Each half of
     # the gap is walked from its own end (B's body there, moved on at the gap's mean
     # velocity), so every blob is predicted from the nearer frame in which B was seen.
-    assign_h, assign_b, assign_sign = [], [], []
+    # Where both cells' tracks were bridged across it (the linker made the blob a track
+    # of its own), each takes one body and the blob's row goes.
     hf = halves["frame"].to_numpy()
     gaps = _gaps(tracks)
     by_gap: dict[int, list[int]] = {}
     for h, gi in _bridged(halves, owner, gaps, reach_um):
         by_gap.setdefault(gi, []).append(h)
         used[h] = True
+    votes: dict[int, list[tuple[float, float, int]]] = {}  # h: (confidence, sign, track)
     for gi, items in by_gap.items():
         g = gaps.iloc[gi]
         vx, vy = (g.x1 - g.x0) / (g.f1 - g.f0), (g.y1 - g.y0) / (g.f1 - g.f0)
@@ -174,10 +181,19 @@ def fill_merged_bodies(
                 if abs(plus - minus) < margin_um:
                     continue  # too close to call: the blob stays whole
                 sign = 1.0 if plus < minus else -1.0  # sign of B's body
-                assign_h.append(h)
-                assign_b.append(int(g.track_id))
-                assign_sign.append(sign)
+                votes.setdefault(h, []).append((abs(plus - minus), sign, int(g.track_id)))
                 last = (hf[h], bx[h] + sign * ex[h], by[h] + sign * ey[h])
+    assign_h, assign_b, assign_sign, drop_h = [], [], [], []
+    for h, v in votes.items():
+        v.sort(reverse=True)
+        assign_h.append(h)
+        assign_b.append(v[0][2])
+        assign_sign.append(v[0][1])
+        if len(v) == 2:  # the second track takes the other body; the blob's row goes
+            assign_h.append(h)
+            assign_b.append(v[1][2])
+            assign_sign.append(-v[0][1])
+            drop_h.append(h)
     if assign_h:
         h = np.asarray(assign_h)
         new_rows.append(_move(out, halves, trow, h, np.asarray(assign_sign), np.asarray(assign_b)))
@@ -202,6 +218,8 @@ def fill_merged_bodies(
             next_id += 1
     if not new_rows:
         return tracks
+    if drop_h:
+        out = out.drop(index=out.index[trow[np.asarray(drop_h)]])
     res = pd.concat([out, *new_rows], ignore_index=True)
     first = res.groupby("track_id")["frame"].min().reset_index()
     first = first.sort_values(["frame", "track_id"], kind="stable")
