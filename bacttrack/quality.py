@@ -41,7 +41,11 @@ per 512² and 18 % at 150, which warn. And for 0.2.0.dev3 (merged bundles split,
 split; seeds 0-2, 39 strict scenes): paired 0.90-0.98, fragments <= 4.0 per 1000,
 ambiguous <= 3.5 %, interpolated 0.4-7.7 %, median |P| 2.37-3.19 µm, none warns; split
 bundles 0.2-7.4 % of the paired frames (crowded, seed 0: 7.4 % and 5.3 %) ->
-``MAX_SPLIT_FRACTION`` = 0.12.
+``MAX_SPLIT_FRACTION`` = 0.12. And for 0.2.0.dev5 (touching bodies taken for two, their
+merged bundle split as they lie; seeds 0-2): split bundles 0.2-8.1 % of the paired frames
+in the strict conditions but touching cells, 9.3-19.6 % with touching cells (4 pairs per
+512², side by side all the time), where the paired bundle still lies 0.05 µm (median) from
+the true one and 95-97 % are the cell's own -> ``MAX_SPLIT_FRACTION`` = 0.22.
 """
 
 from __future__ import annotations
@@ -61,7 +65,7 @@ MAX_P95_UM = 4.8
 MAX_FRAGMENTS_PER_1000 = 20.0
 MAX_AMBIGUOUS_FRACTION = 0.08
 MAX_INTERPOLATED_FRACTION = 0.12
-MAX_SPLIT_FRACTION = 0.12
+MAX_SPLIT_FRACTION = 0.22
 # an end this close to the field's edge is a cell leaving the field, not a lost track
 BORDER_UM = 2.0
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)

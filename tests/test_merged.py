@@ -261,3 +261,13 @@ def test_touching_cells_are_found_and_keep_their_identity(tmp_path):
     assert after["body_recall"] >= before["body_recall"] + 0.03
     assert after["identity_per_1000"] <= before["identity_per_1000"] + 2.0
     assert after["own_bundle"] >= before["own_bundle"] - 0.01
+
+
+def test_split_area_factor_is_checked_and_on_for_bodies_only():
+    from bacttrack.params import DetectParams
+
+    with pytest.raises(ValueError, match="split_area_factor"):
+        DetectParams.red(split_area_factor=0.9)
+    assert DetectParams.red().split_area_factor == 1.4
+    assert DetectParams.green().split_area_factor is None
+    assert DetectParams.red(split_area_factor=None).split_area_factor is None

@@ -492,6 +492,53 @@ def test_split_merged_bundles_halves_keep_their_side():
         PairParams(split_merged_ratio=0.8)
 
 
+def test_the_merged_bundle_of_two_touching_bodies_is_split_as_they_lie():
+    """Two cells side by side the whole time: their bundles are one track of twice the
+    recording's median intensity, never brighter than its own median. It is split across,
+    as the bodies lie (0.5 µm either side), not along its axis."""
+    from bacttrack.pair import split_merged_bundles
+
+    n = 40
+    frames = np.arange(n)
+
+    def tracks(tid, x, y, intensity, major=2.4):
+        return pd.DataFrame(
+            {
+                "track_id": tid,
+                "frame": frames,
+                "x_um": x,
+                "y_um": y,
+                "intensity": intensity,
+                "major_um": major,
+                "orientation_deg": 90.0,
+            }
+        )
+
+    singles = [tracks(k, 40.0 + 6 * k, 20.0, 1000.0) for k in range(4)]
+    merged = tracks(9, 10.0, 23.0, 2000.0, major=2.6)
+    green = pd.concat([*singles, merged], ignore_index=True)
+    bodies = pd.concat(
+        [
+            pd.DataFrame({"track_id": 0, "frame": frames, "x_um": 9.5, "y_um": 20.0}),
+            pd.DataFrame({"track_id": 1, "frame": frames, "x_um": 10.5, "y_um": 20.0}),
+        ],
+        ignore_index=True,
+    )
+    # without the bodies nothing is split: the track is as bright as its own median
+    assert split_merged_bundles(green, ratio=1.6)[1] == -1
+    out, first = split_merged_bundles(green, ratio=1.6, bodies=bodies)
+    halves = out[out.track_id >= first]
+    assert len(halves) == 2 * n and (out.track_id == 9).sum() == 0
+    for _, h in halves.groupby("track_id"):
+        assert h.x_um.round(6).nunique() == 1  # one side all along
+        assert np.isclose(abs(h.x_um.iloc[0] - 10.0), 0.5)
+        assert np.allclose(h.y_um, 23.0)
+        assert np.allclose(h.intensity, 1000.0)
+    # bodies 3 µm apart do not touch: nothing
+    apart = bodies.assign(x_um=np.where(bodies.track_id == 0, 8.5, 11.5))
+    assert split_merged_bundles(green, ratio=1.6, bodies=apart)[1] == -1
+
+
 def wrapped_beside_pull(*, seed: int):
     """A wrapped cell 0 (bundle 50, 0.45 µm off its centre) swimming beside cell 1 (bundle
     51, 2.9 µm behind), the two bundles 2.05 µm apart. In frames 30-69 they are one blob

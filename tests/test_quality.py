@@ -112,7 +112,9 @@ def test_split_share_among_paired_frames():
     figs, warns = quality_check(f, field_um=FIELD_UM)
     assert figs["split_fraction"] == pytest.approx(100 / paired)
     assert not any("split" in w for w in warns)
-    f.loc[f.index[:300], "flag_split"] = True  # 15 %: above the suite's 8 %
+    f.loc[f.index[:300], "flag_split"] = True  # 15 %: within the suite's 20 % (touching)
+    assert not any("split" in w for w in quality_check(f, field_um=FIELD_UM)[1])
+    f.loc[f.index[:500], "flag_split"] = True  # 25 %: above it
     assert any("split" in w for w in quality_check(f, field_um=FIELD_UM)[1])
 
 
