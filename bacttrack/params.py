@@ -57,6 +57,8 @@ def _coerce(kind: str, value: Any) -> tuple[bool, Any, str]:
     """Check ``value`` against a field's annotation; return (ok, value, what is allowed)."""
     optional = kind.endswith("| None")
     base = kind.removesuffix("| None").strip()
+    if optional and isinstance(value, str) and value.strip().lower() in ("none", "null"):
+        value = None  # TOML has no null: an optional key is emptied with the word
     if value is None:
         return optional, value, "a value (this key cannot be empty)"
     if base == "float":

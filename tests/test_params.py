@@ -56,3 +56,16 @@ def test_toml_round_trip(tmp_path):
     bad.write_text("[link\n")
     with pytest.raises(InputError, match="bad.toml"):
         load_toml(bad)
+
+
+def test_optional_keys_are_emptied_with_the_word_none():
+    # TOML has no null: "none" / "null" empty an optional key, in a file or with --set
+    from bacttrack.params import DetectParams, PipelineParams
+
+    p = PipelineParams().merged({"detect_red": {"split_area_factor": "none"}})
+    assert p.detect_red.split_area_factor is None
+    assert DetectParams.green(split_length_factor="NULL").split_length_factor is None
+    with pytest.raises(ParameterError, match="split_area_factor"):
+        PipelineParams().merged({"detect_red": {"split_area_factor": "off"}})
+    with pytest.raises(ParameterError, match="threshold_sigma"):
+        DetectParams(threshold_sigma="none")  # not optional: no emptying it

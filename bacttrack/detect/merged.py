@@ -158,10 +158,12 @@ def _round_blobs(det, big, cand, sols, ok, cov, l1s, l2s) -> None:
     """Separations of round blobs from their motion (``sols`` and ``ok`` in place).
 
     Two bodies side by side make a blob about as wide as long: its moments no longer say
-    which way the bodies lie. Cells swim along their long axis, so the axis is taken from
-    the blob's displacement between ``settings.MERGED_MOTION_FRAMES`` frames before and
-    after, and ``c c^T = Sigma - S(axis)`` (its leading eigenvector). A round blob that
-    does not move far enough is left whole.
+    which way the bodies lie. Cells swim along their long axis through the fluid, so the
+    axis is taken from the blob's displacement between ``settings.MERGED_MOTION_FRAMES``
+    frames before and after, less the recording's common motion (a flow carries every
+    object alike, whatever its axis: :func:`_common_motion`), and ``c c^T = Sigma -
+    S(axis)`` (its leading eigenvector). A round blob that does not move far enough
+    through the fluid (a non-motile pair) is left whole.
     """
     cxx, cyy, cxy = cov
     mean = 0.5 * (cxx + cyy)
@@ -175,6 +177,7 @@ def _round_blobs(det, big, cand, sols, ok, cov, l1s, l2s) -> None:
     frames = cand["frame"].to_numpy()
     cxy_c = cand[["x_um", "y_um"]].to_numpy(float)
     trees: dict[int, tuple[cKDTree, np.ndarray]] = {}
+    flow = _common_motion(fx, xy, k * settings.MERGED_MOTION_REACH_UM)  # µm per frame
 
     def near(f: int, p: np.ndarray) -> np.ndarray | None:
         if f not in trees:
@@ -196,6 +199,7 @@ def _round_blobs(det, big, cand, sols, ok, cov, l1s, l2s) -> None:
         dx, dy = (cxy_c[i] if b is None else b) - (cxy_c[i] if a is None else a)
         if a is None or b is None:
             dx, dy = 2 * dx, 2 * dy
+        dx, dy = dx - 2 * k * flow[0], dy - 2 * k * flow[1]
         if np.hypot(dx, dy) < settings.MERGED_MIN_MOTION_UM:
             continue
         e = np.arctan2(dy, dx)
@@ -212,6 +216,26 @@ def _round_blobs(det, big, cand, sols, ok, cov, l1s, l2s) -> None:
         for sol in sols:
             sol[0][i], sol[1][i] = np.sqrt(nu) * np.cos(ang), np.sqrt(nu) * np.sin(ang)
         ok[i] = True
+
+
+def _common_motion(frame: np.ndarray, xy: np.ndarray, reach_um: float) -> np.ndarray:
+    """Median displacement per frame (µm) of every object to its nearest neighbour in the
+    next frame, within ``reach_um``: the flow, where there is one (swimmers in all
+    directions cancel out in the median)."""
+    order = np.argsort(frame, kind="stable")
+    f, p = frame[order], xy[order]
+    starts = np.flatnonzero(np.r_[True, f[1:] != f[:-1]])
+    ends = np.r_[starts[1:], len(f)]
+    steps = []
+    for a0, a1, b0, b1 in zip(starts[:-1], ends[:-1], starts[1:], ends[1:], strict=True):
+        if f[b0] != f[a0] + 1:
+            continue
+        d, j = cKDTree(p[b0:b1]).query(p[a0:a1], distance_upper_bound=reach_um)
+        hit = np.isfinite(d)
+        steps.append(p[b0:b1][j[hit]] - p[a0:a1][hit])
+    if not steps:
+        return np.zeros(2)
+    return np.median(np.concatenate(steps), axis=0)
 
 
 def _choose_mirror(
