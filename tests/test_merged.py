@@ -32,18 +32,12 @@ def _blob(x, y, cx, cy, axis_deg, frame):
     ) + np.outer([cx, cy], [cx, cy])
     w, v = np.linalg.eigh(s)
     ang = np.degrees(np.arctan2(v[1, 1], v[0, 1]))
-    ang = (ang + 90) % 180 - 90
     return dict(
-        frame=frame,
-        x_um=x,
-        y_um=y,
-        x_px=x / 0.1,
-        y_px=y / 0.1,
+        _single(x, y, (ang + 90) % 180 - 90, frame),
         intensity=2 * INTENSITY,
         area_px=int(1.6 * AREA_PX),
         major_um=4 * np.sqrt(w[1]),
         minor_um=4 * np.sqrt(w[0]),
-        orientation_deg=ang,
         snr=10.0,
     )
 
@@ -102,8 +96,8 @@ def test_bodies_end_to_end_are_marked_so():
 
 
 def test_an_oblique_blob_takes_the_mirror_the_frame_before_shows():
-    # two bodies along x at 30° apart... the shared-orientation model: bodies along 0°,
-    # separation at 50° from their axis; the frame before shows the two bodies apart
+    # bodies along 0°, their separation at 50° from their axis (its mirror image at -50°
+    # fits the blob's moments as well); the frame before shows the two bodies apart
     c = 0.6 * np.array([np.cos(np.radians(50)), np.sin(np.radians(50))])
     before = [_single(10.0 + c[0] * 1.3, 20.0 + c[1] * 1.3, 0.0, 0)]
     before += [_single(10.0 - c[0] * 1.3, 20.0 - c[1] * 1.3, 0.0, 0)]

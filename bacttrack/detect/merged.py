@@ -1,4 +1,4 @@
-"""Splitting blobs of two bodies that touch: one object where two cells lie side by side.
+"""Blobs of two bodies that touch, and where their two bodies lie.
 
 Two cell bodies closer than about their width (side by side, or passing in a crowded
 field) form one region whose filtered profile does not dip between them, so the split of
@@ -13,7 +13,13 @@ cell size) at ``centre +- c`` with a shared orientation have the covariance
 blob's major axis, up to a sign: side by side (``c`` along the minor axis) and end to end
 (along the major axis) have one answer; at an oblique angle the mirror image fits as
 well, and the one whose centres lie nearer the previous frame's bodies is kept (the two
-cells were apart before they touched).
+cells were apart before they touched). A round blob (two bodies side by side) does not
+say which way its bodies lie; its motion through the fluid does (cells swim along their
+axis).
+
+Nothing here changes the detections: :func:`bacttrack.merge_fill.fill_merged_bodies`
+puts the two bodies into the cells' tracks after linking, which decides identity on the
+blobs as detected.
 """
 
 from __future__ import annotations
@@ -49,8 +55,8 @@ def _reference(det: pd.DataFrame) -> tuple[float, float, float, float] | None:
 
 
 def _offsets(det: pd.DataFrame, l1s: float, l2s: float):
-    """Half-separation vectors (cx, cy) of both mirror solutions, the halves' shape, and
-    whether each blob fits the two-body model."""
+    """Half-separation vectors (cx, cy) of both mirror solutions, whether each blob fits
+    the two-body model, and the blobs' covariances (cxx, cyy, cxy)."""
     cxx, cyy, cxy = _cov(
         det["major_um"].to_numpy(float),
         det["minor_um"].to_numpy(float),
