@@ -13,7 +13,8 @@ So the bodies go back after linking:
 1. **A bridged gap.** A track B with no row at the blob's frame, but rows before and
    after, whose straight line between them passes within ``reach_um`` of the blob,
    is the hidden cell: B gets the body nearer its prediction, the blob's own track the
-   other. Where two such tracks pass through a blob (the linker made the blob a track of
+   other, in the frames where walking the gap from its start and from its end give B
+   the same body. Where two such tracks pass through a blob (the linker made the blob a track of
    its own while both cells' tracks were bridged across it), each takes one body and the
    blob's row is dropped.
 2. **A cell never seen alone** (two cells swimming side by side all the time they are in
@@ -151,9 +152,10 @@ def fill_merged_bodies(
     bx, by = halves["x_um"].to_numpy(float), halves["y_um"].to_numpy(float)
     used = np.zeros(len(halves), bool)
     # 1. the hidden cell's track was bridged across the blob: B takes the body nearer
-    # its prediction, where the two bodies differ clearly in that distance. Each half of
-    # the gap is walked from its own end (B's body there, moved on at the gap's mean
-    # velocity), so every blob is predicted from the nearer frame in which B was seen.
+    # its prediction, where the two bodies differ clearly in that distance. The gap is
+    # walked from both ends (B's body there, moved on at the gap's mean velocity) and a
+    # blob is filled only where the two walks give B the same body: a pair turning
+    # about itself inside the blob reads wrong from one end.
     # Where both cells' tracks were bridged across it (the linker made the blob a track
     # of its own), each takes one body and the blob's row goes.
     hf = halves["frame"].to_numpy()
@@ -167,22 +169,13 @@ def fill_merged_bodies(
         g = gaps.iloc[gi]
         vx, vy = (g.x1 - g.x0) / (g.f1 - g.f0), (g.y1 - g.y0) / (g.f1 - g.f0)
         items.sort(key=lambda h: hf[h])
-        mid = 0.5 * (g.f0 + g.f1)
-        walks = (
-            ([h for h in items if hf[h] <= mid], (g.f0, g.x0, g.y0)),
-            ([h for h in items if hf[h] > mid][::-1], (g.f1, g.x1, g.y1)),
-        )
-        for walk, last in walks:
-            for h in walk:
-                dt = hf[h] - last[0]
-                px, py = last[1] + vx * dt, last[2] + vy * dt
-                plus = np.hypot(bx[h] + ex[h] - px, by[h] + ey[h] - py)
-                minus = np.hypot(bx[h] - ex[h] - px, by[h] - ey[h] - py)
-                if abs(plus - minus) < margin_um:
-                    continue  # too close to call: the blob stays whole
-                sign = 1.0 if plus < minus else -1.0  # sign of B's body
-                votes.setdefault(h, []).append((abs(plus - minus), sign, int(g.track_id)))
-                last = (hf[h], bx[h] + sign * ex[h], by[h] + sign * ey[h])
+        fwd = _walk(items, (g.f0, g.x0, g.y0), (vx, vy), hf, bx, by, ex, ey, margin_um)
+        bwd = _walk(items[::-1], (g.f1, g.x1, g.y1), (vx, vy), hf, bx, by, ex, ey, margin_um)
+        for h in items:
+            # kept where the walks from both ends of the gap agree
+            if h in fwd and h in bwd and fwd[h][1] == bwd[h][1]:
+                conf = min(fwd[h][0], bwd[h][0])
+                votes.setdefault(h, []).append((conf, fwd[h][1], int(g.track_id)))
     assign_h, assign_b, assign_sign, drop_h = [], [], [], []
     for h, v in votes.items():
         v.sort(reverse=True)
@@ -226,6 +219,25 @@ def fill_merged_bodies(
     new_id = pd.Series(np.arange(len(first)), index=first["track_id"].to_numpy())
     res["track_id"] = new_id.loc[res["track_id"].to_numpy()].to_numpy().astype(np.int64)
     return res.sort_values(["track_id", "frame"], kind="stable").reset_index(drop=True)
+
+
+def _walk(items, start, v, hf, bx, by, ex, ey, margin_um: float) -> dict:
+    """Along blobs ``items`` (in walking order) from B's body ``start`` = (frame, x, y):
+    {blob: (confidence, sign of B's body)} where one body is clearly nearer B's
+    prediction (its last body moved on at the gap's mean velocity ``v``)."""
+    out = {}
+    last = start
+    for h in items:
+        dt = hf[h] - last[0]
+        px, py = last[1] + v[0] * dt, last[2] + v[1] * dt
+        plus = np.hypot(bx[h] + ex[h] - px, by[h] + ey[h] - py)
+        minus = np.hypot(bx[h] - ex[h] - px, by[h] - ey[h] - py)
+        if abs(plus - minus) < margin_um:
+            continue  # too close to call
+        sign = 1.0 if plus < minus else -1.0
+        out[h] = (abs(plus - minus), sign)
+        last = (hf[h], bx[h] + sign * ex[h], by[h] + sign * ey[h])
+    return out
 
 
 def _track_ends(tracks: pd.DataFrame) -> pd.DataFrame:

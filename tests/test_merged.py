@@ -196,6 +196,22 @@ def test_the_bridged_cell_gets_its_body_back():
     assert np.allclose(inside.x_px, inside.x_um / 0.1)
 
 
+def test_a_gap_whose_ends_disagree_is_not_filled():
+    # cell 1 enters the blob on one side and leaves it on the other (the pair turned
+    # about itself inside): walked from either end the bodies read differently, and no
+    # frame of the blob can be given to cell 1 with confidence
+    tracks = _two_cells_merging()
+    after = (tracks.track_id == 1) & (tracks.frame > 20)
+    tracks.loc[after, "y_um"] = 20.5
+    tracks.loc[after, "y_px"] = 205.0
+    a_after = (tracks.track_id == 0) & (tracks.frame > 20)
+    tracks.loc[a_after, "y_um"] = 19.5
+    tracks.loc[a_after, "y_px"] = 195.0
+    halves = _halves_for(tracks, 0, range(10, 21), 0.0, 0.5)
+    out = fill_merged_bodies(tracks, halves)
+    pd.testing.assert_frame_equal(out, tracks)
+
+
 def test_a_cell_never_seen_alone_becomes_a_track():
     # two cells side by side the whole time: one blob track, no second track at all
     tracks = _track(0, list(range(30)), (lambda f: 10 + 0.3 * f, 20.0))
