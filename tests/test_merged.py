@@ -95,10 +95,12 @@ def test_bodies_end_to_end_are_marked_so():
     assert {round(a[0], 2), round(b[0], 2)} == {8.8, 11.2}
 
 
-def test_an_oblique_blob_takes_the_mirror_the_frame_before_shows():
-    # bodies along 0°, their separation at 50° from their axis (its mirror image at -50°
-    # fits the blob's moments as well); the frame before shows the two bodies apart
-    c = 0.6 * np.array([np.cos(np.radians(50)), np.sin(np.radians(50))])
+@pytest.mark.parametrize("angle_deg", [50.0, -50.0])
+def test_an_oblique_blob_takes_the_mirror_the_frame_before_shows(angle_deg):
+    # bodies along 0°, their separation at +-50° from their axis (its mirror image fits
+    # the blob's moments as well); the frame before shows the two bodies apart. Both
+    # signs are tried, so that keeping either mirror image always cannot pass.
+    c = 0.6 * np.array([np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))])
     before = [_single(10.0 + c[0] * 1.3, 20.0 + c[1] * 1.3, 0.0, 0)]
     before += [_single(10.0 - c[0] * 1.3, 20.0 - c[1] * 1.3, 0.0, 0)]
     blobs = [_blob(10.0, 20.0, c[0], c[1], 0.0, f) for f in range(1, 60)]
