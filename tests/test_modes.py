@@ -161,3 +161,69 @@ def test_wrap_threshold_parameter():
     assert out["mode"].tolist() == ["wrapped", "push"]
     out = label_frames(t, drift=Drift.zero(), params=PARAMS.replace(wrap_threshold_um=0.5))
     assert out["mode"].tolist() == ["push", "push"]
+
+
+def reversal(kink, *, p_change, noise_after=0.0, n_frames=21):
+    """One cell that swims -x until frame ``kink`` and +x after it (the extreme position is
+    at ``kink``), its bundle wrapped (|P| 0.4 µm) before frame ``p_change`` and pushing
+    (bundle 2.8 µm behind, along -x) from it. ``noise_after`` (µm) jitters the positions
+    after the kink so that the forward window fits worse than the backward one."""
+    f = np.arange(n_frames)
+    x = -20.0 * np.minimum(f, kink) / FPS + 20.0 * np.maximum(f - kink, 0) / FPS
+    jitter = noise_after * np.where(f > kink, (-1.0) ** f, 0.0)
+    p = np.where(f < p_change, 0.4, 2.8)
+    return pd.DataFrame(
+        {
+            "cell_id": 0,
+            "frame": f,
+            "x_um": x + jitter,
+            "y_um": 0.0,
+            "flag_x_um": x + jitter - p,
+            "flag_y_um": 0.0,
+        }
+    )
+
+
+def test_edge_preserving_velocity_keeps_a_reversal_sharp():
+    t = reversal(10, p_change=10)
+    v = add_velocity(t, fps=FPS, drift=Drift.zero(), params=PARAMS)["vx_um_s"].to_numpy()
+    c = add_velocity(
+        t, fps=FPS, drift=Drift.zero(), params=PARAMS.replace(velocity_method="centred")
+    )
+    # one frame from the turn the one-sided window lies wholly on one side: full speed
+    assert v[9] == pytest.approx(-20.0) and v[11] == pytest.approx(20.0)
+    assert abs(c["vx_um_s"].to_numpy()[10]) < 5.0  # the centred window straddles it
+
+
+@pytest.mark.parametrize("noise_after", [0.0, 0.002])
+def test_turn_frame_takes_the_velocity_of_its_own_bundle_state(noise_after):
+    # the image of frame 10 already shows the pushing bundle: its velocity is the new one,
+    # even where the window on the other side of the turn fits better
+    t = reversal(10, p_change=10, noise_after=noise_after)
+    out = label_frames(
+        add_velocity(t, fps=FPS, drift=Drift.zero(), params=PARAMS),
+        drift=Drift.zero(),
+        params=PARAMS,
+    )
+    assert out["vx_um_s"].iloc[10] > 15.0
+    assert out["mode"].tolist() == ["wrapped"] * 10 + ["push"] * 11
+
+
+@pytest.mark.parametrize("noise_before", [0.0, 0.002])
+def test_turn_frame_keeps_the_old_velocity_while_its_bundle_is_old(noise_before):
+    # the other convention: frame 10 still shows the old (pulling) bundle, so it keeps the
+    # velocity it arrived with, even where the window after the turn fits better
+    f = np.arange(21)
+    x = 20.0 * np.minimum(f, 10) / FPS - 20.0 * np.maximum(f - 10, 0) / FPS
+    x = x + noise_before * np.where(f < 10, (-1.0) ** f, 0.0)
+    p = np.where(f <= 10, -2.8, 0.4)  # pull (bundle ahead, +x) up to frame 10, then wrapped
+    t = pd.DataFrame(
+        {"cell_id": 0, "frame": f, "x_um": x, "y_um": 0.0, "flag_x_um": x - p, "flag_y_um": 0.0}
+    )
+    out = label_frames(
+        add_velocity(t, fps=FPS, drift=Drift.zero(), params=PARAMS),
+        drift=Drift.zero(),
+        params=PARAMS,
+    )
+    assert out["vx_um_s"].iloc[10] > 15.0
+    assert out["mode"].tolist() == ["pull"] * 11 + ["wrapped"] * 10
