@@ -533,3 +533,25 @@ def test_touching_objects_split_like_one_watershed_per_region():
         ws = watershed(-filt, seeds, mask=regions == r)
         for i, (y, x) in enumerate(mine):
             np.testing.assert_array_equal(got == got[y, x], ws == i + 1)
+
+
+@pytest.mark.parametrize("f", [1, 2, 3, 4])
+@pytest.mark.parametrize("dtype", [np.uint16, np.float32])
+def test_block_sums_equal_a_reshaped_sum(f, dtype):
+    from bacttrack.detect.filter import _bin
+
+    rng = np.random.default_rng(f)
+    images = (rng.random((3, 37, 50)) * 4000).astype(dtype)  # neither side a multiple of f
+    yc, xc = 37 // f, 50 // f
+    want = images[:, : yc * f, : xc * f].astype(np.float64).reshape(3, yc, f, xc, f).sum((2, 4))
+    got = _bin(images, f)
+    assert got.dtype == np.float32 and got.shape == (3, yc, xc)
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+
+
+def test_background_sample_of_spread_frames_is_read_whole():
+    from bacttrack.detect.background import _read_frames
+
+    stack = np.arange(10 * 4 * 5, dtype=np.uint16).reshape(10, 4, 5)
+    for idx in ([0, 3, 9], [2, 3, 4], [7]):
+        np.testing.assert_array_equal(_read_frames(stack, np.array(idx)), stack[idx])

@@ -93,7 +93,13 @@ def _read_frames(frames: Any, idx: np.ndarray) -> np.ndarray:
     """Read frames ``idx`` (sorted) of a lazy stack as one (n, Y, X) array."""
     if len(idx) and idx[-1] - idx[0] + 1 == len(idx):
         return np.asarray(frames[int(idx[0]) : int(idx[-1]) + 1])
-    return np.stack([np.asarray(frames[int(i) : int(i) + 1])[0] for i in idx])
+    out = None
+    for j, i in enumerate(idx):  # into one array: no list of frames to stack (copy) after
+        frame = np.asarray(frames[int(i) : int(i) + 1])[0]
+        if out is None:
+            out = np.empty((len(idx), *frame.shape), frame.dtype)
+        out[j] = frame
+    return out if out is not None else np.asarray(frames[0:0])
 
 
 def background_estimate(
@@ -193,6 +199,9 @@ class BlockModel:
         Robust sigma of the coarse (tile-skip) map.
     coarse_background : ndarray, shape (Y // 4, X // 4), float32
         Block-summed background.
+    binned_background : ndarray, shape (Y // BIN, X // BIN), float32
+        The background block-summed ``BIN`` x ``BIN`` (``settings.BIN`` when the model was
+        made), subtracted from every binned chunk of the block; None: binned per chunk.
     """
 
     start: int
@@ -204,6 +213,7 @@ class BlockModel:
     filtered_sigma: float
     coarse_sigma: float
     coarse_background: np.ndarray
+    binned_background: np.ndarray | None = None
 
 
 def block_model(
@@ -252,4 +262,5 @@ def block_model(
         filtered_sigma=max(robust_sigma(inner), 1e-6),
         coarse_sigma=max(robust_sigma(coarse), 1e-6),
         coarse_background=_bin(bg[None], settings.COARSE_FACTOR)[0],
+        binned_background=_bin(bg[None], settings.BIN)[0],
     )

@@ -70,7 +70,10 @@ def _detect_chunk(
     if not len(crops):
         return {}
     resid = braw
-    resid -= _bin(model.background[None], b)[0]
+    bg = model.binned_background
+    if bg is None or bg.shape != resid.shape[1:]:
+        bg = _bin(model.background[None], b)[0]
+    resid -= bg
     bcrops = crops.copy()
     bcrops[:, 1:5] //= b
     parts = []

@@ -34,6 +34,11 @@ def _bin(images: np.ndarray, f: int) -> np.ndarray:
     rows = np.add(a[..., 0::f, :], a[..., 1::f, :], dtype=np.float32)
     for i in range(2, f):
         rows += a[..., i::f, :]
+    if f == 2 and xc:
+        # the column pairs as the two halves of a complex64: the same additions as the
+        # strided ones below, about 1.5x faster
+        pairs = rows.view(np.complex64)
+        return pairs.real + pairs.imag
     out = np.add(rows[..., 0::f], rows[..., 1::f])
     for i in range(2, f):
         out += rows[..., i::f]
