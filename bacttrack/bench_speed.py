@@ -237,7 +237,13 @@ def _child(arg: str) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "no drift data": expected, the scene has none
         t0, c0 = time.perf_counter(), time.process_time()
-        summary = run_recording(a["tif"], a["out"], params=params, plots=a.get("plots", "all"))
+        summary = run_recording(
+            a["tif"],
+            a["out"],
+            params=params,
+            plots=a.get("plots", "all"),
+            fork_channels=a.get("fork", True),  # as `bacttrack run` does
+        )
         run_s, run_cpu = time.perf_counter() - t0, time.process_time() - c0
     late = sorted({m.split(".")[0] for m in set(sys.modules) - before} - {"bacttrack"})
     print(

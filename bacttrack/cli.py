@@ -177,6 +177,7 @@ def run(
         progress=report,
         inputs=tuple(p for p in (config_file,) if p),
         report=not no_report,
+        fork_channels=True,  # this process is the command's own
     )
     c = summary["counts"]
     modes = ", ".join(f"{m} {n}" for m, n in c["runs_per_mode"].items() if n)

@@ -159,6 +159,29 @@ def _fill_merges(det: pd.DataFrame, trk: pd.DataFrame, factor: float, link_param
     return fill_merged_bodies(trk, halves, min_frames=link_params.min_track_frames)
 
 
+def predictive_drift(drift: Any, params: PipelineParams) -> tuple[float, float] | None:
+    """The drift velocity linking predicts positions with (None: not predictive)."""
+    if not params.link.predictive:
+        return None
+    return (drift.vx_um_s, drift.vy_um_s) if drift is not None else (0.0, 0.0)
+
+
+def green_job(
+    recording: Any, params: PipelineParams, *, drift: Any, threads: int
+) -> dict[str, Any]:
+    """The keywords of :func:`detect_and_link` for the green channel of ``recording``,
+    as :func:`track_channels` gives them, on ``threads`` threads."""
+    return {
+        "link_params": params.link,
+        "pixel_size_um": recording.pixel_size_um,
+        "fps": recording.fps,
+        "drift_um_s": predictive_drift(drift, params),
+        "link": True,
+        "threads": threads,
+        "detect_params": params.detect_green,
+    }
+
+
 def track_channels(
     recording: Any,
     params: PipelineParams,
@@ -174,9 +197,11 @@ def track_channels(
     The channels run side by side in threads, or, given the run's ``worker``
     (:class:`WorkerSlot`) with a started worker and the :func:`open_input` keywords
     ``reopen``, the green one of a large recording in the worker's interpreter (no shared
-    GIL). Either way each channel gets its share of ``params.stack.threads`` and the
-    tables are the same; a worker that fails leaves its channel to this process. A slot
-    waiting to start its figure worker starts it when the first channel is detected.
+    GIL), or, where the slot has forked the green channel's job
+    (:meth:`WorkerSlot.fork_green`), in that child. Either way each channel gets its share
+    of ``params.stack.threads`` and the tables are the same; a worker or child that fails
+    leaves its channel to this process. A slot waiting to start its figure worker starts
+    it when the first channel is detected.
 
     Bodies are detected in the red channel with the green light that bleeds into it
     taken out (:func:`bacttrack.detect.unmix.bleed_correction`, ``stack.green_bleed_through``).
@@ -220,7 +245,10 @@ def track_channels(
     remote = None
     big = recording.n_frames * int(np.prod(recording.red.shape[1:])) >= OFFLOAD_MIN_PIXEL_FRAMES
     helper = worker.worker if worker is not None else None
-    if helper is not None and reopen is not None and "green" in jobs and big:
+    forked = getattr(worker, "forked", None)
+    if forked is not None and "green" in jobs and link:
+        helper, remote = forked, jobs.pop("green")
+    elif helper is not None and reopen is not None and "green" in jobs and big:
         job = {**kw, "threads": max(1, cores - cores // 2), "detect_params": params.detect_green}
         if helper.submit("track", reopen, "green", **job):
             remote = jobs.pop("green")
@@ -376,7 +404,7 @@ def analyse(
             "flow direction is taken as +y"
         )
     fps = recording.fps
-    predictive = (drift.vx_um_s, drift.vy_um_s) if params.link.predictive else None
+    predictive = predictive_drift(drift, params)
     _, trks, t_track, bleed = track_channels(
         recording,
         params,
@@ -623,9 +651,12 @@ class WorkerSlot:
     def __init__(self, plots: str, threads: int | None) -> None:
         n = threads if threads is not None else (os.cpu_count() or 1)
         self.worker: Any = None
+        self.forked: Any = None  # the green channel's ForkedJob (fork_green)
+        self._cores = n
         self._late = False
         self._lock = threading.Lock()
-        if n < 2 or os.environ.get("BACTTRACK_WORKER", "1") == "0":
+        self._off = os.environ.get("BACTTRACK_WORKER", "1") == "0"
+        if n < 2 or self._off:
             return
         if n >= WORKER_MIN_CORES:
             self.worker = self._start(figures_only=False)
@@ -638,6 +669,46 @@ class WorkerSlot:
 
         worker = Worker(figures_only=figures_only)
         return worker if worker.alive else None
+
+    def fork_green(
+        self,
+        recording: Any,
+        params: PipelineParams,
+        *,
+        drift: Any,
+        reopen: dict[str, Any],
+        before: threading.Thread | None = None,
+    ) -> None:
+        """Start tracking the green channel in a forked child (:mod:`bacttrack._fork`).
+
+        Only on 2 or more cores where no worker interpreter runs yet (from
+        :data:`WORKER_MIN_CORES` cores the worker takes large recordings), for a
+        recording with a green channel, on Linux, and not with ``BACTTRACK_WORKER=0``.
+        ``before`` (the import prefetch) is joined first: a fork in the middle of an
+        import would hand the child a half-imported module. Call it before the run starts
+        threads of its own.
+        """
+        from ._fork import ForkedJob, can_fork
+
+        if (
+            self._off
+            or self._cores < 2
+            or self.worker is not None
+            or self.forked is not None
+            or recording.green is None
+            or not can_fork()
+        ):
+            return
+        if before is not None:
+            before.join()
+        from ._worker import track
+
+        job = green_job(
+            recording, params, drift=drift, threads=max(1, self._cores - self._cores // 2)
+        )
+        forked = ForkedJob(track, reopen, "green", **job)
+        if forked.started:
+            self.forked = forked
 
     def start_late(self) -> None:
         """Start the figure-only worker now, if this run has one waiting (thread-safe)."""
@@ -662,6 +733,9 @@ class WorkerSlot:
 
     def close(self) -> None:
         worker, self.worker, self._late = self.worker, None, False
+        forked, self.forked = self.forked, None
+        if forked is not None:
+            forked.close()
         if worker is not None:
             worker.close()
 
@@ -704,6 +778,7 @@ def run_recording(
     progress: Progress = _silent,
     inputs: tuple[str | os.PathLike, ...] = (),
     report: bool = True,
+    fork_channels: bool = False,
 ) -> dict[str, Any]:
     """The whole analysis of one recording into ``out_dir`` (``bacttrack run``).
 
@@ -722,6 +797,10 @@ def run_recording(
         gallery; :func:`bacttrack.report.write_report`).
     inputs : tuple of path
         Further files the caller read (a config file), protected like the recording.
+    fork_channels : bool
+        On 2-3 cores (Linux), track the green channel in a forked copy of this process
+        while this one tracks the red (:mod:`bacttrack._fork`; same tables). For callers
+        that own the process (``bacttrack run``); the default keeps both channels here.
 
     Returns
     -------
@@ -741,10 +820,9 @@ def run_recording(
         # a worker imports what it needs itself; without one, prefetch matplotlib here
         mpl = ("matplotlib.figure", "matplotlib.backends.backend_agg")
         later = mpl if which != "none" and not worker.draws_figures else ()
-        prefetch_imports(("trackpy", *later))
+        prefetch = prefetch_imports(("trackpy", *later))
         timer = Timer()
         recording = timer("open", open_input, path, red=red, green=green, params=params.stack)
-        hashes = hash_inputs(recording.paths)
         for note in recording.notices:
             progress(note)
         if drift is None and drift_source is not None:
@@ -756,6 +834,10 @@ def run_recording(
         stack_params = params.stack
         if getattr(recording, "split_shift_px", None) is not None:  # measured once, here
             stack_params = stack_params.replace(split_shift_px=tuple(recording.split_shift_px))
+        reopen = {"path": path, "red": red, "green": green, "params": stack_params}
+        if fork_channels:  # before the hash thread: the fork copies no thread
+            worker.fork_green(recording, params, drift=drift, reopen=reopen, before=prefetch)
+        hashes = hash_inputs(recording.paths)
         result = analyse(
             recording,
             params=params,
@@ -763,7 +845,7 @@ def run_recording(
             drift_source=desc,
             progress=progress,
             worker=worker,
-            reopen={"path": path, "red": red, "green": green, "params": stack_params},
+            reopen=reopen,
         )
         if not len(result.frames):
             warn(f"{path or red}: no cells found: empty tables written, no plots")

@@ -1,0 +1,146 @@
+"""The green channel in a forked child (bacttrack._fork): same tables, safe fallbacks."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+
+from bacttrack import _fork, _worker, pipeline
+from bacttrack.params import PipelineParams
+from bacttrack.synth import draw_recording, write_recording
+
+pytestmark = pytest.mark.skipif(not _fork.can_fork(), reason="forks on Linux only")
+
+TWO = PipelineParams.from_dict({"stack": {"threads": 2}})  # two cores whatever the machine
+TABLES = ("frames.csv", "runs.csv", "tracks_red.csv", "tracks_green.csv")
+
+
+def _double(x):
+    return 2 * x
+
+
+def _fail():
+    raise RuntimeError("boom")
+
+
+def _talk():
+    print("from the child", flush=True)
+    os.write(2, b"child stderr\n")
+    return os.getpid()
+
+
+def test_job_answers_with_its_value_and_seconds():
+    job = _fork.ForkedJob(_double, 21)
+    assert job.started
+    value, seconds = job.result()
+    assert value == 42 and 0 <= seconds < 30
+    assert job.result() is None  # collected once
+
+
+def test_failing_job_answers_none():
+    assert _fork.ForkedJob(_fail).result() is None
+
+
+def test_child_output_goes_nowhere(capfd):
+    pid = _fork.ForkedJob(_talk).result()[0]
+    assert pid != os.getpid()
+    out, err = capfd.readouterr()
+    assert "child" not in out and "child" not in err
+
+
+def test_close_ends_a_running_child():
+    job = _fork.ForkedJob(time.sleep, 60)
+    pid = job.pid
+    t0 = time.perf_counter()
+    job.close()
+    assert time.perf_counter() - t0 < 5
+    with pytest.raises(ChildProcessError):
+        os.waitpid(pid, os.WNOHANG)  # reaped: no zombie left
+    job.close()  # idempotent
+    assert job.result() is None
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fork")
+    rec = draw_recording(n_cells=6, shape=(128, 128), n_frames=80, seed=7, render=False)
+    write_recording(rec, d / "rec")
+    return d / "rec.tif"
+
+
+def _tables(out):
+    return {n: (out / n).read_bytes() for n in TABLES}
+
+
+@pytest.fixture(scope="module")
+def alone(stack, tmp_path_factory):
+    out = tmp_path_factory.mktemp("alone") / "out"
+    pipeline.run_recording(stack, out, params=TWO, plots="none", report=False)
+    return _tables(out)
+
+
+def _spy(monkeypatch):
+    answers = []
+    real = _fork.ForkedJob.result
+
+    def result(self):
+        got = real(self)
+        answers.append(got is not None)
+        return got
+
+    monkeypatch.setattr(_fork.ForkedJob, "result", result)
+    return answers
+
+
+def test_forked_green_channel_gives_the_same_tables(stack, alone, tmp_path, monkeypatch):
+    answers = _spy(monkeypatch)
+    out = tmp_path / "out"
+    summary = pipeline.run_recording(
+        stack, out, params=TWO, plots="none", report=False, fork_channels=True
+    )
+    assert answers == [True]  # the child tracked the green channel
+    assert len(alone["tracks_green.csv"]) > 1000
+    assert _tables(out) == alone
+    assert summary["wall_time_s"]["detect_green"] > 0  # the child's stage times come back
+
+
+def test_failed_child_leaves_the_channel_to_the_run(stack, alone, tmp_path, monkeypatch):
+    answers = _spy(monkeypatch)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("the child fails")
+
+    monkeypatch.setattr(_worker, "track", broken)  # the fork inherits the patch
+    out = tmp_path / "out"
+    pipeline.run_recording(stack, out, params=TWO, plots="none", report=False, fork_channels=True)
+    assert answers == [False]
+    assert _tables(out) == alone
+
+
+@pytest.mark.parametrize(
+    "setting", ["library call", "one core", "BACTTRACK_WORKER=0", "one channel"]
+)
+def test_no_fork_where_it_does_not_apply(stack, tmp_path, monkeypatch, setting):
+    forks = []
+    monkeypatch.setattr(_fork.ForkedJob, "__init__", lambda self, *a, **k: forks.append(a))
+    params, fork, kw = TWO, True, {}
+    if setting == "library call":
+        fork = False
+    elif setting == "one core":
+        params = PipelineParams.from_dict({"stack": {"threads": 1}})
+    elif setting == "BACTTRACK_WORKER=0":
+        monkeypatch.setenv("BACTTRACK_WORKER", "0")
+    else:
+        rec = draw_recording(n_cells=3, shape=(96, 96), n_frames=30, seed=2, render=False)
+        write_recording(rec, tmp_path / "one")
+        import tifffile
+
+        red = tifffile.imread(tmp_path / "one.tif")[:, 0]
+        tifffile.imwrite(tmp_path / "red.tif", red)
+        stack, kw = None, {"red": tmp_path / "red.tif"}
+    pipeline.run_recording(
+        stack, tmp_path / "out", params=params, plots="none", report=False, fork_channels=fork, **kw
+    )
+    assert forks == []
