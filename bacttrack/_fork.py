@@ -1,10 +1,12 @@
-"""One job in a forked copy of this process: the green channel beside the red one.
+"""Jobs in a forked copy of this process: the green channel beside the red one, then figures.
 
 On two or three cores, ``bacttrack run`` tracks the green channel in a child made with
 :func:`os.fork` once the run's imports are done, while the parent tracks the red one. The
 child starts with every module already imported (a fresh worker interpreter spends about
 a second of CPU importing them again, which on two cores competes with detection), and the
 two channels then share neither one interpreter's lock (the GIL) nor trackpy's state.
+Once it has answered, the child imports the figures' code (``after``) and takes further
+jobs: it draws part of the figures while the worker interpreter draws the rest.
 
 Forking a process copies only the thread that forks, so the run forks before it starts any
 thread of its own (the import prefetch is joined first, the input's hash starts after) and
@@ -12,11 +14,13 @@ only where it owns the process: ``bacttrack run`` and the speed bench ask for it
 call of :func:`bacttrack.pipeline.run_recording` does not unless told to (a notebook has
 threads of its own). Linux only: macOS frameworks are not fork-safe.
 
-The child writes nothing but its answer, pickled on a pipe; its stdout and stderr go to
-the null device (the parent reports for both channels), and it leaves with
-:func:`os._exit`, so no cleanup of the parent's (the staging folder, the output lock)
-runs in it. Any failure to fork, to compute or to answer makes :meth:`ForkedJob.result`
-return None, and the caller does the job itself.
+The child reads the recording and writes only its answers, pickled on a pipe, and the
+figures it is asked to draw into the run's staging folder, as the worker interpreter does.
+Its stdout and stderr go to the null device (the parent reports for both channels), it is
+killed when the parent dies (``PR_SET_PDEATHSIG``), and it leaves with :func:`os._exit`,
+so no cleanup of the parent's (the staging folder, the output lock) runs in it. Any
+failure to fork, to compute or to answer makes :meth:`ForkedJob.result` return None, and
+the caller does the job itself.
 """
 
 from __future__ import annotations
@@ -24,13 +28,18 @@ from __future__ import annotations
 import os
 import pickle
 import signal
+import struct
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from contextlib import suppress
 from typing import Any
 
 __all__ = ["ForkedJob", "can_fork"]
+
+_LEN = struct.Struct(">Q")
+_PR_SET_PDEATHSIG = 1
 
 
 def can_fork() -> bool:
@@ -48,84 +57,195 @@ def _silence() -> None:
     sys.stdout = sys.stderr = open(os.devnull, "w")  # noqa: SIM115 (lives until _exit)
 
 
-class ForkedJob:
-    """``fn(*args, **kwargs)`` in a forked child; :meth:`result` collects it.
+def _die_with(parent: int) -> None:
+    """Have the kernel kill this child when its parent dies (Linux), and check it lives."""
+    with suppress(Exception):
+        import ctypes
 
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != parent:  # gone before the request took effect
+        os._exit(1)
+
+
+def _write(fd: int, obj: Any) -> None:
+    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    view = memoryview(_LEN.pack(len(data)) + data)
+    while view:
+        view = view[os.write(fd, view) :]
+
+
+def _read_exact(fd: int, n: int) -> bytes | None:
+    parts, left = [], n
+    while left:
+        block = os.read(fd, min(left, 1 << 20))
+        if not block:
+            return None  # the other end closed
+        parts.append(block)
+        left -= len(block)
+    return b"".join(parts)
+
+
+def _read(fd: int) -> Any:
+    """The next message; EOFError when the other end closed."""
+    head = _read_exact(fd, _LEN.size)
+    if head is None:
+        raise EOFError
+    body = _read_exact(fd, _LEN.unpack(head)[0])
+    if body is None:
+        raise EOFError
+    return pickle.loads(body)
+
+
+def _serve(jobs: Mapping[str, Callable[..., Any]], first: tuple, after: str | None, io) -> None:
+    """The child: answer ``first``, run ``after``, then answer jobs until the pipe closes."""
+    requests, answers = io
+    job: tuple | None = first
+    while job is not None:
+        kind, args, kwargs = job
+        try:
+            t0 = time.perf_counter()
+            value = jobs[kind](*args, **kwargs)
+            answer: tuple = ("ok", value, time.perf_counter() - t0)
+        except Exception as exc:  # reported: the parent does the job itself
+            answer = ("error", repr(exc), 0.0)
+        _write(answers, answer)
+        if after is not None:
+            with suppress(Exception):  # a later job that needs it reports the failure
+                jobs[after]()
+            after = None
+        try:
+            job = _read(requests)
+        except EOFError:
+            job = None
+
+
+class ForkedJob:
+    """``jobs[kind](*args, **kwargs)`` in a forked child, which then takes more jobs.
+
+    The API is :class:`bacttrack._worker.Worker`'s: :meth:`result` collects the first job,
+    :meth:`submit` sends the next (one at a time), :meth:`close` ends the child.
     ``started`` is False where the fork failed (or the platform cannot fork): then
-    :meth:`result` returns None at once.
+    :meth:`result` returns None at once. ``after`` names a job (no arguments, no answer)
+    the child runs once it has answered the first, e.g. imports for the jobs to come.
     """
 
-    def __init__(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        jobs: Mapping[str, Callable[..., Any]],
+        kind: str,
+        *args: Any,
+        after: str | None = None,
+        **kwargs: Any,
+    ) -> None:
         self.pid: int | None = None
-        self._read: int | None = None
+        self._requests: int | None = None  # parent -> child
+        self._answers: int | None = None  # child -> parent
+        self._pending = False
+        self._sender: threading.Thread | None = None
+        self._send_error: BaseException | None = None
         if not can_fork():
             return
-        read, write = os.pipe()  # close-on-exec: later subprocesses do not hold them
+        req_r, req_w = os.pipe()  # close-on-exec: later subprocesses do not hold them
+        ans_r, ans_w = os.pipe()
+        parent = os.getpid()
         try:
             pid = os.fork()
         except OSError:
-            os.close(read)
-            os.close(write)
+            for fd in (req_r, req_w, ans_r, ans_w):
+                os.close(fd)
             return
-        if pid == 0:  # the child: compute, answer, leave without any cleanup
+        if pid == 0:  # the child: serve, then leave without any cleanup
             code = 1
             try:
-                os.close(read)
+                os.close(req_w)
+                os.close(ans_r)
+                _die_with(parent)
                 _silence()
-                t0 = time.perf_counter()
-                value = fn(*args, **kwargs)
-                answer = ("ok", value, time.perf_counter() - t0)
-                with os.fdopen(write, "wb") as pipe:
-                    pickle.dump(answer, pipe, protocol=pickle.HIGHEST_PROTOCOL)
+                _serve(jobs, (kind, args, kwargs), after, (req_r, ans_w))
                 code = 0
-            except BaseException:  # any failure: the parent does the job itself
+            except BaseException:
                 pass
             finally:
                 os._exit(code)
-        os.close(write)
-        self.pid, self._read = pid, read
+        os.close(req_r)
+        os.close(ans_w)
+        self.pid, self._requests, self._answers = pid, req_w, ans_r
+        self._pending = True
 
     @property
     def started(self) -> bool:
         return self.pid is not None
 
+    @property
+    def alive(self) -> bool:
+        """Started, not closed, and its child not exited."""
+        if self.pid is None:
+            return False
+        with suppress(ChildProcessError):
+            done, _ = os.waitpid(self.pid, os.WNOHANG)
+            return done == 0
+        return False
+
+    def submit(self, kind: str, *args: Any, **kwargs: Any) -> bool:
+        """Send the next job without waiting; False when the child is gone or busy."""
+        if self._pending or self._requests is None or not self.alive:
+            return False
+        fd = self._requests
+        self._send_error = None
+
+        def send() -> None:  # a pipe holds 64 KiB: the child may still be importing
+            try:
+                _write(fd, (kind, args, kwargs))
+            except BaseException as exc:  # the child died: result() says so
+                self._send_error = exc
+
+        self._pending = True
+        self._sender = threading.Thread(target=send, name="bacttrack-fork-send", daemon=True)
+        self._sender.start()
+        return True
+
     def result(self) -> tuple[Any, float] | None:
-        """(the job's return value, the child's seconds on it), or None on any failure."""
-        if self.pid is None or self._read is None:
+        """(the job's return value, the child's seconds on it), or None on any failure.
+
+        After a failure the child is ended (later submits return False)."""
+        if not self._pending or self._answers is None:
             return None
-        read, self._read = self._read, None
+        self._pending = False
         try:
-            with os.fdopen(read, "rb") as pipe:
-                data = pipe.read()  # until the child closes its end (it exits)
-        except OSError:
-            data = b""
-        ok = self._reap() == 0
-        if not ok or not data:
-            return None
-        try:
-            kind, value, seconds = pickle.loads(data)
+            answer = _read(self._answers)
         except Exception:
+            answer = None
+        if self._sender is not None:
+            self._sender.join()
+            self._sender = None
+        ok = (
+            self._send_error is None
+            and isinstance(answer, tuple)
+            and len(answer) == 3
+            and answer[0] == "ok"
+        )
+        if not ok:
+            self.close()
             return None
-        return (value, seconds) if kind == "ok" else None
+        return answer[1], answer[2]
 
     def close(self) -> None:
-        """Abandon the job: end the child if it still runs (idempotent)."""
+        """End the child (a job in progress is abandoned; idempotent)."""
         if self.pid is None:
             return
-        if self._read is not None:
-            os.close(self._read)
-            self._read = None
-        with suppress(ProcessLookupError):
-            os.kill(self.pid, signal.SIGKILL)
-        self._reap()
-
-    def _reap(self) -> int | None:
-        """Wait for the child; its exit code (None if it was reaped already)."""
         pid, self.pid = self.pid, None
-        if pid is None:
-            return None
-        try:
-            _, status = os.waitpid(pid, 0)
-        except ChildProcessError:
-            return None
-        return os.waitstatus_to_exitcode(status)
+        with suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+        with suppress(ChildProcessError):
+            os.waitpid(pid, 0)
+        if self._sender is not None:  # its write fails now that the child is gone
+            self._sender.join()
+            self._sender = None
+        for name in ("_requests", "_answers"):
+            fd = getattr(self, name)
+            if fd is not None:
+                with suppress(OSError):
+                    os.close(fd)
+                setattr(self, name, None)
+        self._pending = False

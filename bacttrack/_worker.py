@@ -173,7 +173,11 @@ def _plots(*args: Any, **kwargs: Any) -> list:
     return make_plots(*args, **kwargs)
 
 
-JOBS = {"track": track, "plots": _plots}
+def _warm_figures_job() -> None:
+    _warm_figures()
+
+
+JOBS = {"track": track, "plots": _plots, "warm_figures": _warm_figures_job}
 
 
 def _warm_figures() -> None:

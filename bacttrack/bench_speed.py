@@ -6,7 +6,9 @@ the least any analysis of the stack does. Ratios to it, measured minutes apart o
 machine, move far less with the machine and its load than seconds do.
 
 Every measurement runs in a fresh interpreter so that its imports and its peak RSS are its
-own (the peak RSS of a child comes from ``os.wait4``). Measured, each ``repeat`` times
+own (the peak RSS of a child comes from ``os.wait4``; that of a ``bacttrack run`` with its
+forked child and worker interpreter is sampled from /proc every 20 ms and summed, shared
+pages counted twice). Measured, each ``repeat`` times
 (the median is reported):
 
 * the reference pass and a whole in-process :func:`bacttrack.pipeline.run_recording`
@@ -39,6 +41,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -175,12 +178,42 @@ def _exe(name: str = "bacttrack") -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "bacttrack.cli"]
 
 
+def _tree_rss_kb(pid: int) -> int:
+    """Summed RSS (KiB) of ``pid`` and its descendants, from /proc (0 where unreadable).
+
+    Pages a forked child shares with its parent count twice: an upper bound."""
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            with open(f"/proc/{p}/status") as fh:
+                total += next((int(x.split()[1]) for x in fh if x.startswith("VmRSS")), 0)
+            for task in os.listdir(f"/proc/{p}/task"):
+                with open(f"/proc/{p}/task/{task}/children") as fh:
+                    todo += [int(c) for c in fh.read().split()]
+        except (OSError, ValueError):
+            continue
+    return total
+
+
+def _watch_tree(pid: int, done: threading.Event, peak: list[int], every_s: float = 0.02) -> None:
+    while not done.wait(every_s):
+        peak[0] = max(peak[0], _tree_rss_kb(pid))
+
+
 def spawn(cmd: list[str], *, env: dict[str, str] | None = None) -> dict[str, Any]:
-    """Run ``cmd``; its wall time, exit status, output and own peak RSS (``os.wait4``)."""
+    """Run ``cmd``; its wall time, exit status, output and peak RSS: its own
+    (``os.wait4``) and, sampled every 20 ms, that of it and its children together
+    (``peak_tree_rss_mb``: a run's forked child and worker interpreter; Linux)."""
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=env)
+        done, peak = threading.Event(), [0]
+        watch = threading.Thread(target=_watch_tree, args=(proc.pid, done, peak), daemon=True)
+        watch.start()
         _, status, usage = os.wait4(proc.pid, 0)
+        done.set()
+        watch.join()
         wall = time.perf_counter() - t0
         proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here, not by Popen
         out.seek(0)
@@ -191,6 +224,7 @@ def spawn(cmd: list[str], *, env: dict[str, str] | None = None) -> dict[str, Any
             "stdout": out.read(),
             "stderr": err.read(),
             "peak_rss_mb": usage.ru_maxrss / 1024.0,  # Linux: KiB
+            "peak_tree_rss_mb": max(peak[0], usage.ru_maxrss) / 1024.0,
             "cpu_s": usage.ru_utime + usage.ru_stime,
         }
     if res["rc"] != 0:
@@ -272,6 +306,7 @@ def process_run(tif: Path, out: Path, *, threads: int | None = None) -> dict[str
         "wall_s": res["wall_s"],
         "cpu_s": res["cpu_s"],
         "peak_rss_mb": res["peak_rss_mb"],
+        "peak_tree_rss_mb": res["peak_tree_rss_mb"],
         "wall_time_s": summary["wall_time_s"],
     }
 
@@ -422,6 +457,11 @@ def load_average() -> list[float]:
 
 
 # ----------------------------------------------------------------------------- the bench
+
+
+def _tree_mb(run: dict[str, Any]) -> float:
+    """Peak RSS (MB) of a run with its children; results of older versions had only its own."""
+    return float(run.get("peak_tree_rss_mb", run["peak_rss_mb"]))
 
 
 def _stages(wall_time_s: dict[str, float]) -> dict[str, float]:
@@ -613,7 +653,9 @@ def _summarise(
         "report_share": _median(
             [x["wall_time_s"].get("report", 0.0) / x["wall_time_s"]["total"] for x in inp]
         ),
-        "peak_rss_gb": _median([x["peak_rss_mb"] for x in proc]) * 2**20 / 1e9,
+        # the run with its forked child and worker interpreter (shared pages twice)
+        "peak_rss_gb": _median([_tree_mb(x) for x in proc]) * 2**20 / 1e9,
+        "peak_rss_gb_main": _median([x["peak_rss_mb"] for x in proc]) * 2**20 / 1e9,
         "fps_inprocess": main.n_frames / _median([x["run_s"] for x in inp]),
         "import_s": _median([i["import_s"] for i in imports]),
         "help_s": _median(help_s),
@@ -627,7 +669,8 @@ def _summarise(
         lg, ls = raw["long"], scenes["long"]
         fig["long_fps"] = ls.n_frames / _median([x["wall_s"] for x in lg])
         fig["long_fps_inprocess"] = ls.n_frames / _median([x["wall_time_s"]["total"] for x in lg])
-        fig["long_peak_rss_gb"] = _median([x["peak_rss_mb"] for x in lg]) * 2**20 / 1e9
+        fig["long_peak_rss_gb"] = _median([_tree_mb(x) for x in lg]) * 2**20 / 1e9
+        fig["long_peak_rss_gb_main"] = _median([x["peak_rss_mb"] for x in lg]) * 2**20 / 1e9
     t1 = [_analysis_s(x["wall_time_s"]) for x in raw["threads_1"]]
     t2 = [_analysis_s(x["wall_time_s"]) for x in raw["threads_2"]]
     fig["thread_speedup"] = _median([a / b for a, b in zip(t1, t2, strict=True)])
@@ -700,7 +743,7 @@ def format_speed(res: dict[str, Any]) -> str:
         f"  figures' share of the run (time waited for them): {100 * f['figures_share']:.1f} %"
         f"{mark('figures_share')}; drawing them took {100 * f['figures_drawing_share']:.1f} %"
         f" of the run's wall time, overlapped (report.html {100 * f['report_share']:.1f} %)",
-        f"  peak RSS (process): {f['peak_rss_gb']:.2f} GB{mark('peak_rss_gb')}",
+        f"  peak RSS (process with its children): {f['peak_rss_gb']:.2f} GB{mark('peak_rss_gb')}",
         "  stages (s): " + ", ".join(f"{k} {v:.2f}" for k, v in res["stages_s"].items()),
     ]
     if "long_fps" in f:

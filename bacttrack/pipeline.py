@@ -564,8 +564,10 @@ def write_outputs(
     """Write frames/runs/tracks/stats/plots/summary into ``out_dir`` (which exists).
 
     The figures (``plots``: "all", "summary" or "none") are drawn while the tables are
-    written: by ``figure_worker`` (a started :class:`bacttrack._worker.Worker`) when given,
-    else on a thread; a recording without cells gets no figures.
+    written: by ``figure_worker`` (a started :class:`bacttrack._worker.Worker`, or a list
+    of helpers with its API, which share the figures out) when given, else on a thread; a
+    recording without cells gets no figures. A helper that fails leaves its figures to
+    this process; the files are the same whoever draws them.
 
     Returns
     -------
@@ -584,11 +586,28 @@ def write_outputs(
         "flow_dir": tuple(result.drift.flow_direction()),
         "formats": tuple(plot_formats),
     }
-    sent = draw and figure_worker is not None and figure_worker.submit("plots", *args, **kw)
+    if isinstance(figure_worker, (list, tuple)):
+        helpers = [h for h in figure_worker if h is not None]
+    else:
+        helpers = [figure_worker] if figure_worker is not None else []
+    sent: list[tuple[Any, dict[str, Any]]] = []  # (helper, its keywords)
+    here: list[str] = []  # figures drawn in this process
+    if draw:
+        from .plots import _selected
+
+        names = _selected(plots)
+        for i, helper in enumerate(helpers):  # alternate figures: they cost about alike
+            job = {**kw, "which": names[i :: len(helpers)]}
+            if job["which"] and helper.submit("plots", *args, **job):
+                sent.append((helper, job))
+            else:
+                here += job["which"]
+        if not helpers:
+            here = list(names)
     future, pool = None, None
-    if draw and not sent:
+    if here:
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="bacttrack-plots")
-        future = pool.submit(_timed_plots, args, kw)
+        future = pool.submit(_timed_plots, args, {**kw, "which": tuple(here)})
     write_csv(result.frames, out_dir / "frames.csv")
     write_csv(result.runs, out_dir / "runs.csv")
     write_csv(result.tracks_red, out_dir / "tracks_red.csv")
@@ -605,14 +624,17 @@ def write_outputs(
             return
         done[0] = True
         t_wait = time.perf_counter()
-        got = figure_worker.result() if sent else None
-        if sent and got is None:  # the worker failed: draw here
-            got = _timed_plots(args, kw)
-        elif not sent:
-            got = future.result()
+        drawing = []  # seconds of each drawer: they draw side by side
+        for helper, job in sent:
+            got = helper.result()
+            if got is None:  # the helper failed: its figures are drawn here
+                got = _timed_plots(args, job)
+            drawing.append(got[1])
+        if future is not None:
+            drawing.append(future.result()[1])
             pool.shutdown()
         summary["wall_time_s"]["plots"] = time.perf_counter() - t_wait
-        summary["wall_time_s"]["plots_drawing"] = got[1]
+        summary["wall_time_s"]["plots_drawing"] = max(drawing, default=0.0)
 
     if not defer_figures:
         wait()
@@ -653,6 +675,7 @@ class WorkerSlot:
         self.worker: Any = None
         self.forked: Any = None  # the green channel's ForkedJob (fork_green)
         self._cores = n
+        self._plots = plots
         self._late = False
         self._lock = threading.Lock()
         self._off = os.environ.get("BACTTRACK_WORKER", "1") == "0"
@@ -701,12 +724,14 @@ class WorkerSlot:
             return
         if before is not None:
             before.join()
-        from ._worker import track
+        from ._worker import JOBS
 
         job = green_job(
             recording, params, drift=drift, threads=max(1, self._cores - self._cores // 2)
         )
-        forked = ForkedJob(track, reopen, "green", **job)
+        # then it readies the figures' code, to draw some of them beside the worker
+        after = "warm_figures" if self._plots != "none" else None
+        forked = ForkedJob(JOBS, "track", reopen, "green", after=after, **job)
         if forked.started:
             self.forked = forked
 
@@ -722,14 +747,19 @@ class WorkerSlot:
         """A worker is (or will be) there to draw the figures."""
         return self.worker is not None or self._late
 
-    def for_figures(self) -> Any:
-        """The worker when it is ready to draw (else None, and it is stopped)."""
-        if self.worker is None:
-            return None
-        if self.worker.ready(LATE_WORKER_WAIT_S):
-            return self.worker
-        self.close()
-        return None
+    def for_figures(self) -> list[Any]:
+        """The helpers ready to draw: the worker (if ready, else it is stopped) and the
+        forked child once it has answered its channel (the figures are shared out)."""
+        helpers = []
+        if self.worker is not None:
+            if self.worker.ready(LATE_WORKER_WAIT_S):
+                helpers.append(self.worker)
+            else:
+                worker, self.worker, self._late = self.worker, None, False
+                worker.close()
+        if self.forked is not None and self.forked.alive:
+            helpers.append(self.forked)
+        return helpers
 
     def close(self) -> None:
         worker, self.worker, self._late = self.worker, None, False
@@ -865,7 +895,7 @@ def run_recording(
             summary=summary,
             plots=which,
             plot_formats=plot_formats,
-            figure_worker=worker.for_figures() if which != "none" else None,
+            figure_worker=worker.for_figures() if which != "none" else [],
             defer_figures=report,
         )
         if report:

@@ -31,27 +31,47 @@ def _talk():
     return os.getpid()
 
 
+JOBS = {"double": _double, "fail": _fail, "talk": _talk, "sleep": time.sleep}
+
+
 def test_job_answers_with_its_value_and_seconds():
-    job = _fork.ForkedJob(_double, 21)
+    job = _fork.ForkedJob(JOBS, "double", 21)
     assert job.started
     value, seconds = job.result()
     assert value == 42 and 0 <= seconds < 30
     assert job.result() is None  # collected once
+    assert job.submit("double", 5) and not job.submit("double", 6)  # one job at a time
+    assert job.result()[0] == 10
+    job.close()
+    assert not job.alive and not job.submit("double", 1)
+
+
+def test_after_job_runs_once_before_the_next_job(tmp_path):
+    mark = tmp_path / "after"
+    jobs = {**JOBS, "mark": lambda: mark.write_text("x"), "seen": lambda: mark.exists()}
+    job = _fork.ForkedJob(jobs, "double", 1, after="mark")
+    assert job.result()[0] == 2
+    assert job.submit("seen") and job.result()[0] is True
+    job.close()
 
 
 def test_failing_job_answers_none():
-    assert _fork.ForkedJob(_fail).result() is None
+    job = _fork.ForkedJob(JOBS, "fail")
+    assert job.result() is None
+    assert not job.alive  # a failed job ends the child
 
 
 def test_child_output_goes_nowhere(capfd):
-    pid = _fork.ForkedJob(_talk).result()[0]
+    job = _fork.ForkedJob(JOBS, "talk")
+    pid = job.result()[0]
+    job.close()
     assert pid != os.getpid()
     out, err = capfd.readouterr()
     assert "child" not in out and "child" not in err
 
 
 def test_close_ends_a_running_child():
-    job = _fork.ForkedJob(time.sleep, 60)
+    job = _fork.ForkedJob(JOBS, "sleep", 60)
     pid = job.pid
     t0 = time.perf_counter()
     job.close()
@@ -112,7 +132,7 @@ def test_failed_child_leaves_the_channel_to_the_run(stack, alone, tmp_path, monk
     def broken(*args, **kwargs):
         raise RuntimeError("the child fails")
 
-    monkeypatch.setattr(_worker, "track", broken)  # the fork inherits the patch
+    monkeypatch.setitem(_worker.JOBS, "track", broken)  # the fork inherits the patch
     out = tmp_path / "out"
     pipeline.run_recording(stack, out, params=TWO, plots="none", report=False, fork_channels=True)
     assert answers == [False]
@@ -144,3 +164,43 @@ def test_no_fork_where_it_does_not_apply(stack, tmp_path, monkeypatch, setting):
         stack, tmp_path / "out", params=params, plots="none", report=False, fork_channels=fork, **kw
     )
     assert forks == []
+
+
+def _figures(out):
+    return {p.name: p.read_bytes() for p in sorted((out / "plots").glob("*.png"))}
+
+
+@pytest.fixture(scope="module")
+def alone_figures(stack, tmp_path_factory):
+    out = tmp_path_factory.mktemp("alone_fig") / "out"
+    mp = pytest.MonkeyPatch()
+    mp.setenv("BACTTRACK_WORKER", "0")  # every figure drawn in this process
+    try:
+        pipeline.run_recording(stack, out, params=TWO, report=False)
+    finally:
+        mp.undo()
+    return _tables(out), _figures(out)
+
+
+@pytest.mark.parametrize("child_fails", [False, True])
+def test_figures_shared_with_the_child_are_the_same(
+    stack, alone_figures, tmp_path, monkeypatch, child_fails
+):
+    drawn = []
+    real = _fork.ForkedJob.submit
+
+    def submit(self, kind, *args, **kwargs):
+        if kind == "plots":
+            drawn.append(tuple(kwargs["which"]))
+        return real(self, "fail" if child_fails else kind, *args, **kwargs)
+
+    monkeypatch.setitem(_worker.JOBS, "fail", _fail)
+    monkeypatch.setattr(_fork.ForkedJob, "submit", submit)
+    monkeypatch.setattr(pipeline, "LATE_WORKER_WAIT_S", 60.0)  # the worker draws too
+    out = tmp_path / "out"
+    summary = pipeline.run_recording(stack, out, params=TWO, report=False, fork_channels=True)
+    tables, figures = alone_figures
+    assert len(figures) == 8
+    assert drawn and 0 < len(drawn[0]) < 8  # the child was given part of the figures
+    assert _tables(out) == tables and _figures(out) == figures
+    assert summary["wall_time_s"]["plots_drawing"] > 0
