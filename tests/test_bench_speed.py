@@ -36,10 +36,10 @@ def test_chunk_counts_follow_the_blocks_of_the_default_parameters():
 
 
 def test_check_flags_each_target_by_its_direction():
-    res = bs.check({"ratio_inprocess": 0.49, "long_fps": 59.0, "import_s": float("nan")})
+    res = bs.check({"ratio_inprocess": 0.49, "long_fps": 59.0, "import_main_s": float("nan")})
     assert res["ratio_inprocess"]["pass"] is True
     assert res["long_fps"]["pass"] is False  # ">=" 60
-    assert res["import_s"]["pass"] is False  # not measured does not pass
+    assert res["import_main_s"]["pass"] is False  # not measured does not pass
     assert set(res) == set(bs.SPEED_TARGETS)
 
 
