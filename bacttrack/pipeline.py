@@ -267,6 +267,8 @@ def track_channels(
         }
         results = {ch: f.result() for ch, f in futures.items()}
     if remote is not None:
+        if worker is not None and helper is forked:
+            worker.idle()
         got = helper.result()
         if got is None:  # the worker failed: track the channel here
             stack, dp = remote
@@ -598,7 +600,9 @@ def write_outputs(
         names = _selected(plots)
         for i, helper in enumerate(helpers):  # alternate figures: they cost about alike
             job = {**kw, "which": names[i :: len(helpers)]}
-            if job["which"] and helper.submit("plots", *args, **job):
+            if helper == HERE:
+                here += job["which"]
+            elif job["which"] and helper.submit("plots", *args, **job):
                 sent.append((helper, job))
             else:
                 here += job["which"]
@@ -662,6 +666,15 @@ OFFLOAD_MIN_PIXEL_FRAMES = 100_000_000
 LATE_WORKER_WAIT_S = 0.2
 
 
+#: A figure helper that stands for this process (:meth:`WorkerSlot.for_figures`).
+HERE = "here"
+
+
+def _warm_quietly(warm: Callable[[], None]) -> None:
+    with contextlib.suppress(Exception):  # the figures' own imports report a failure
+        warm()
+
+
 class WorkerSlot:
     """The run's worker interpreter (:class:`bacttrack._worker.Worker`), if any.
 
@@ -674,6 +687,8 @@ class WorkerSlot:
         n = threads if threads is not None else (os.cpu_count() or 1)
         self.worker: Any = None
         self.forked: Any = None  # the green channel's ForkedJob (fork_green)
+        self._warming: threading.Thread | None = None  # figures' imports here (idle)
+        self._warm_when_idle = False
         self._cores = n
         self._plots = plots
         self._late = False
@@ -736,11 +751,35 @@ class WorkerSlot:
             self.forked = forked
 
     def start_late(self) -> None:
-        """Start the figure-only worker now, if this run has one waiting (thread-safe)."""
+        """Start the figure-only worker now, if this run has one waiting (thread-safe).
+
+        Where a forked child tracks the green channel, no worker interpreter is started
+        (its start costs a run on 2 cores about a second of CPU while both channels are
+        detected): this process imports the figures' code while it waits for the child's
+        channel (:meth:`idle`), and the figures are shared between it and the child."""
         with self._lock:
-            if self._late and self.worker is None:
-                self._late = False
+            if not (self._late and self.worker is None):
+                return
+            self._late = False
+            if self.forked is not None:
+                self._warm_when_idle = True  # see idle()
+            else:
                 self.worker = self._start(figures_only=True)
+
+    def idle(self) -> None:
+        """This process is about to wait for the forked child's channel: where no worker
+        interpreter was started for the figures (:meth:`start_late`), import their code
+        now on a thread, in the time otherwise spent waiting."""
+        with self._lock:
+            if not self._warm_when_idle:
+                return
+            self._warm_when_idle = False
+            from ._worker import _warm_figures
+
+            self._warming = threading.Thread(
+                target=_warm_quietly, args=(_warm_figures,), name="bacttrack-warm", daemon=True
+            )
+            self._warming.start()
 
     @property
     def draws_figures(self) -> bool:
@@ -748,9 +787,15 @@ class WorkerSlot:
         return self.worker is not None or self._late
 
     def for_figures(self) -> list[Any]:
-        """The helpers ready to draw: the worker (if ready, else it is stopped) and the
-        forked child once it has answered its channel (the figures are shared out)."""
-        helpers = []
+        """The helpers ready to draw: the worker (if ready, else it is stopped), the
+        forked child once it has answered its channel, and :data:`HERE` (this process)
+        where it warmed the figures' code beside the child (the figures are shared out)."""
+        helpers: list[Any] = []
+        if self._warming is not None:
+            self._warming.join()  # matplotlib is not thread-safe: the warm-up ends first
+            self._warming = None
+            if self.forked is not None and self.forked.alive:
+                helpers.append(HERE)
         if self.worker is not None:
             if self.worker.ready(LATE_WORKER_WAIT_S):
                 helpers.append(self.worker)

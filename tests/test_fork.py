@@ -196,11 +196,28 @@ def test_figures_shared_with_the_child_are_the_same(
 
     monkeypatch.setitem(_worker.JOBS, "fail", _fail)
     monkeypatch.setattr(_fork.ForkedJob, "submit", submit)
-    monkeypatch.setattr(pipeline, "LATE_WORKER_WAIT_S", 60.0)  # the worker draws too
     out = tmp_path / "out"
     summary = pipeline.run_recording(stack, out, params=TWO, report=False, fork_channels=True)
     tables, figures = alone_figures
     assert len(figures) == 8
-    assert drawn and 0 < len(drawn[0]) < 8  # the child was given part of the figures
+    assert drawn and len(drawn[0]) >= 4  # the child drew its share (or all of them)
     assert _tables(out) == tables and _figures(out) == figures
     assert summary["wall_time_s"]["plots_drawing"] > 0
+
+
+def test_no_worker_interpreter_beside_the_fork(stack, alone_figures, tmp_path, monkeypatch):
+    started = []
+    real = _worker.Worker.__init__
+
+    def init(self, *args, **kwargs):
+        started.append(kwargs)
+        real(self, *args, **kwargs)
+
+    monkeypatch.setattr(_worker.Worker, "__init__", init)
+    out = tmp_path / "out"
+    pipeline.run_recording(stack, out, params=TWO, report=False, fork_channels=True)
+    assert started == []  # the child and this process draw: no interpreter to start
+    assert _figures(out) == alone_figures[1]
+    # without the fork, the late figure worker still starts
+    pipeline.run_recording(stack, tmp_path / "out2", params=TWO, report=False)
+    assert len(started) == 1
