@@ -30,7 +30,6 @@ import pickle
 import signal
 import struct
 import sys
-import threading
 import time
 from collections.abc import Callable, Mapping
 from contextlib import suppress
@@ -142,8 +141,7 @@ class ForkedJob:
         self._requests: int | None = None  # parent -> child
         self._answers: int | None = None  # child -> parent
         self._pending = False
-        self._sender: threading.Thread | None = None
-        self._send_error: BaseException | None = None
+        self._sender: Any = None  # bacttrack._worker.Sender of the job in flight
         if not can_fork():
             return
         req_r, req_w = os.pipe()  # close-on-exec: later subprocesses do not hold them
@@ -191,18 +189,11 @@ class ForkedJob:
         """Send the next job without waiting; False when the child is gone or busy."""
         if self._pending or self._requests is None or not self.alive:
             return False
+        from ._worker import Sender
+
         fd = self._requests
-        self._send_error = None
-
-        def send() -> None:  # a pipe holds 64 KiB: the child may still be importing
-            try:
-                _write(fd, (kind, args, kwargs))
-            except BaseException as exc:  # the child died: result() says so
-                self._send_error = exc
-
         self._pending = True
-        self._sender = threading.Thread(target=send, name="bacttrack-fork-send", daemon=True)
-        self._sender.start()
+        self._sender = Sender(lambda: _write(fd, (kind, args, kwargs)), "bacttrack-fork-send")
         return True
 
     def result(self) -> tuple[Any, float] | None:
@@ -216,19 +207,14 @@ class ForkedJob:
             answer = _read(self._answers)
         except Exception:
             answer = None
-        if self._sender is not None:
-            self._sender.join()
-            self._sender = None
-        ok = (
-            self._send_error is None
-            and isinstance(answer, tuple)
-            and len(answer) == 3
-            and answer[0] == "ok"
-        )
-        if not ok:
+        error = self._sender.join() if self._sender is not None else None
+        self._sender = None
+        from ._worker import unpack_answer
+
+        got = unpack_answer(answer, error)
+        if got is None:
             self.close()
-            return None
-        return answer[1], answer[2]
+        return got
 
     def close(self) -> None:
         """End the child (a job in progress is abandoned; idempotent)."""

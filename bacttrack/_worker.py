@@ -29,6 +29,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 __all__ = ["Worker"]
@@ -41,13 +42,41 @@ READY = b"R"
 PARENT_POLL_S = 0.2
 
 
+class Sender:
+    """Writes one job to a helper on a thread: a pipe holds 64 KiB and the helper may
+    still be importing, so the caller does not wait. :meth:`join` returns the write's
+    error, if any (the helper died)."""
+
+    def __init__(self, write: Callable[[], None], name: str) -> None:
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, args=(write,), name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self, write: Callable[[], None]) -> None:
+        try:
+            write()
+        except BaseException as exc:  # the helper died: result() says so
+            self.error = exc
+
+    def join(self) -> BaseException | None:
+        self._thread.join()
+        return self.error
+
+
+def unpack_answer(answer: Any, send_error: BaseException | None) -> tuple[Any, float] | None:
+    """(value, seconds) of a helper's ``("ok", value, seconds)`` answer to a job that was
+    sent whole, else None."""
+    if send_error is not None or not isinstance(answer, tuple) or len(answer) != 3:
+        return None
+    return (answer[1], answer[2]) if answer[0] == "ok" else None
+
+
 class Worker:
     """One worker interpreter; :meth:`submit` a job, then :meth:`result`, then the next."""
 
     def __init__(self, *, figures_only: bool = False) -> None:
         self._proc: subprocess.Popen | None = None
-        self._sender: threading.Thread | None = None
-        self._send_error: BaseException | None = None
+        self._sender: Sender | None = None
         self._used = False
         self._ready = False
         # the parent's pid on the command line: it may be gone before the child asks
@@ -86,18 +115,14 @@ class Worker:
         if not self.alive or self._sender is not None:
             return False
         payload = pickle.dumps((kind, args, kwargs), protocol=pickle.HIGHEST_PROTOCOL)
-        self._send_error = None
+        stdin = self._proc.stdin
 
-        def send() -> None:  # a pipe holds 64 KiB: the child may still be importing
-            try:
-                self._proc.stdin.write(payload)
-                self._proc.stdin.flush()
-            except BaseException as exc:  # the child died: result() says so
-                self._send_error = exc
+        def send() -> None:
+            stdin.write(payload)
+            stdin.flush()
 
         self._used = True
-        self._sender = threading.Thread(target=send, name="bacttrack-worker", daemon=True)
-        self._sender.start()
+        self._sender = Sender(send, "bacttrack-worker")
         return True
 
     def result(self) -> tuple[Any, float] | None:
@@ -112,18 +137,12 @@ class Worker:
             answer = pickle.load(self._proc.stdout) if self._ready else None
         except Exception:
             answer = None
-        self._sender.join()
+        error = self._sender.join()
         self._sender = None
-        ok = (
-            self._send_error is None
-            and isinstance(answer, tuple)
-            and len(answer) == 3
-            and answer[0] == "ok"
-        )
-        if not ok:
+        got = unpack_answer(answer, error)
+        if got is None:
             self.close()
-            return None
-        return answer[1], answer[2]
+        return got
 
     def close(self) -> None:
         """End the worker (a job in progress is abandoned)."""

@@ -38,15 +38,15 @@ import os
 import platform
 import re
 import statistics
-import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
+
+from ._spawn import _exe, spawn  # noqa: F401 (spawn: part of this module's API)
 
 #: What a ``bacttrack run`` imports (a run after these still loads the submodules that
 #: matplotlib and pandas load on first use: the results' ``late_imports``).
@@ -174,67 +174,6 @@ def reference_pass_s(path: str | os.PathLike, *, sigma_px: float = 1.0) -> float
 
 
 # ----------------------------------------------------------------------------- processes
-
-
-def _exe(name: str = "bacttrack") -> list[str]:
-    """The console script beside this interpreter, else ``python -m bacttrack.cli``."""
-    script = Path(sys.executable).with_name(name)
-    return [str(script)] if script.exists() else [sys.executable, "-m", "bacttrack.cli"]
-
-
-def _tree_rss_kb(pid: int) -> int:
-    """Summed RSS (KiB) of ``pid`` and its descendants, from /proc (0 where unreadable).
-
-    Pages a forked child shares with its parent count twice: an upper bound."""
-    total, todo = 0, [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            with open(f"/proc/{p}/status") as fh:
-                total += next((int(x.split()[1]) for x in fh if x.startswith("VmRSS")), 0)
-            for task in os.listdir(f"/proc/{p}/task"):
-                with open(f"/proc/{p}/task/{task}/children") as fh:
-                    todo += [int(c) for c in fh.read().split()]
-        except (OSError, ValueError):
-            continue
-    return total
-
-
-def _watch_tree(pid: int, done: threading.Event, peak: list[int], every_s: float = 0.02) -> None:
-    while not done.wait(every_s):
-        peak[0] = max(peak[0], _tree_rss_kb(pid))
-
-
-def spawn(cmd: list[str], *, env: dict[str, str] | None = None) -> dict[str, Any]:
-    """Run ``cmd``; its wall time, exit status, output and peak RSS: its own
-    (``os.wait4``) and, sampled every 20 ms, that of it and its children together
-    (``peak_tree_rss_mb``: a run's forked child and worker interpreter; Linux)."""
-    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
-        t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=env)
-        done, peak = threading.Event(), [0]
-        watch = threading.Thread(target=_watch_tree, args=(proc.pid, done, peak), daemon=True)
-        watch.start()
-        _, status, usage = os.wait4(proc.pid, 0)
-        done.set()
-        watch.join()
-        wall = time.perf_counter() - t0
-        proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here, not by Popen
-        out.seek(0)
-        err.seek(0)
-        res = {
-            "wall_s": wall,
-            "rc": proc.returncode,
-            "stdout": out.read(),
-            "stderr": err.read(),
-            "peak_rss_mb": usage.ru_maxrss / 1024.0,  # Linux: KiB
-            "peak_tree_rss_mb": max(peak[0], usage.ru_maxrss) / 1024.0,
-            "cpu_s": usage.ru_utime + usage.ru_stime,
-        }
-    if res["rc"] != 0:
-        tail = res["stderr"].strip().splitlines()[-3:]
-        raise RuntimeError(f"{' '.join(cmd[:3])} ... failed (exit {res['rc']}): {tail}")
-    return res
 
 
 def _child_json(args: dict[str, Any]) -> dict[str, Any]:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from bacttrack import _worker, pipeline
+from bacttrack import _slot, _worker, pipeline
 from bacttrack.params import PipelineParams
 from bacttrack.synth import draw_recording, write_recording
 
@@ -79,7 +79,7 @@ def test_worker_gives_the_same_outputs(stack, alone, tmp_path, monkeypatch):
 def test_late_worker_on_two_cores_draws_the_figures(stack, alone, tmp_path, monkeypatch):
     """On 2-3 cores a figure-only worker starts once a channel is detected (this small
     recording is linked before the worker's imports end: wait for them here)."""
-    monkeypatch.setattr(pipeline, "LATE_WORKER_WAIT_S", 60.0)
+    monkeypatch.setattr(_slot, "LATE_WORKER_WAIT_S", 60.0)
     jobs = _spy(monkeypatch)
     two = PipelineParams.from_dict({"stack": {"threads": 2}})
     pipeline.run_recording(stack, tmp_path / "out", params=two)
@@ -88,7 +88,7 @@ def test_late_worker_on_two_cores_draws_the_figures(stack, alone, tmp_path, monk
 
 
 def test_a_late_worker_not_ready_leaves_the_figures_here(stack, alone, tmp_path, monkeypatch):
-    monkeypatch.setattr(pipeline, "LATE_WORKER_WAIT_S", 0.0)
+    monkeypatch.setattr(_slot, "LATE_WORKER_WAIT_S", 0.0)
     jobs = _spy(monkeypatch)
     monkeypatch.setattr(_worker.Worker, "ready", lambda self, timeout_s=0.0: False)
     two = PipelineParams.from_dict({"stack": {"threads": 2}})

@@ -72,7 +72,7 @@ def worker_init(parent_pid: int, death_signal: bool) -> None:
     global PARENT_PID
     PARENT_PID = parent_pid
     # the pool's processes already share the cores: no run starts its own worker
-    # interpreter (bacttrack.pipeline.WorkerSlot), whose imports would only add CPU
+    # interpreter (bacttrack._slot.WorkerSlot), whose imports would only add CPU
     os.environ["BACTTRACK_WORKER"] = "0"
     if death_signal:
         set_parent_death_signal()
