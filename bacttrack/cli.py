@@ -587,5 +587,31 @@ def report(folder, stack, max_cells, quiet):
     say(f"wrote {path}")
 
 
+def entry() -> None:
+    """The ``bacttrack`` console script: :func:`main`, then a fast exit.
+
+    Every file a command writes is closed and its helpers are ended when it returns, so
+    the interpreter's teardown (about 0.3 s of module cleanup after a run) is skipped:
+    the streams are flushed and the process leaves with :func:`os._exit`. Callers of
+    :func:`main` (``click.testing.CliRunner``, scripts) keep the normal exit. An
+    unexpected exception propagates as usual.
+    """
+    try:
+        main()
+        code = 0
+    except SystemExit as exc:
+        if exc.code is None or isinstance(exc.code, int):
+            code = exc.code or 0
+        else:  # SystemExit("message"): printed, status 1, as Python does
+            print(exc.code, file=sys.stderr)
+            code = 1
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (`| head`): nothing left to say
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

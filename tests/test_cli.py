@@ -290,3 +290,27 @@ def test_bench_tiny_scene_reports_figures(runner, tmp_path):
 def test_bench_unknown_scene_exit_2(runner):
     res = runner.invoke(main, ["bench", "--scenes", "huge"])
     assert res.exit_code == 2 and "huge" in res.output
+
+
+def test_console_script_exits_fast_without_losing_output(tmp_path):
+    import subprocess
+    import sys as _sys
+
+    from bacttrack import __version__
+
+    cmd = [_sys.executable, "-m", "bacttrack.cli"]
+    # entry() leaves by os._exit: the output and the exit status must still come through
+    res = subprocess.run([*cmd, "--help"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and "Usage:" in res.stdout and "run" in res.stdout
+    res = subprocess.run([*cmd, "--version"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and __version__ in res.stdout
+    missing = tmp_path / "missing.tif"
+    res = subprocess.run(
+        [*cmd, "run", str(missing), "--out", str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines()[-1].endswith("no such file")
+    assert not (tmp_path / "out").exists()
