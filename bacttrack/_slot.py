@@ -37,11 +37,14 @@ def _warm_quietly(warm: Callable[[], None]) -> None:
 
 
 class WorkerSlot:
-    """The run's worker interpreter (:class:`bacttrack._worker.Worker`), if any.
+    """The run's worker interpreter (:class:`bacttrack._worker.Worker`) and forked child
+    (:class:`bacttrack._fork.ForkedJob`), if any.
 
-    With at least :data:`WORKER_MIN_CORES` cores (``threads``; None: every core) it starts
-    at once; with 2-3 cores and figures to draw, at :meth:`start_late` (when the first
-    channel is detected); otherwise never. ``BACTTRACK_WORKER=0`` turns it off.
+    With at least :data:`WORKER_MIN_CORES` cores (``threads``; None: every core) the worker
+    starts at once; with 2-3 cores the green channel goes to a forked child where the
+    caller asks for it (:meth:`fork_green`), else a worker for the figures starts at
+    :meth:`start_late` (when the first channel is detected); otherwise neither.
+    ``BACTTRACK_WORKER=0`` turns both off.
     """
 
     def __init__(self, plots: str, threads: int | None) -> None:
@@ -105,7 +108,7 @@ class WorkerSlot:
         job = green_job(
             recording, params, drift=drift, threads=max(1, self._cores - self._cores // 2)
         )
-        # then it readies the figures' code, to draw some of them beside the worker
+        # then it readies the figures' code, to draw half of them beside this process
         after = "warm_figures" if self._plots != "none" else None
         forked = ForkedJob(JOBS, "track", reopen, "green", after=after, **job)
         if forked.started:
