@@ -16,7 +16,8 @@ threads of its own). Linux only: macOS frameworks are not fork-safe.
 
 The child reads the recording and writes only its answers, pickled on a pipe, and the
 figures it is asked to draw into the run's staging folder, as the worker interpreter does.
-Its stdout and stderr go to the null device (the parent reports for both channels), it is
+It closes every file descriptor it inherited (the output lock above all) but its pipes,
+its stdout and stderr go to the null device (the parent reports for both channels), it is
 killed when the parent dies (``PR_SET_PDEATHSIG``), and it leaves with :func:`os._exit`,
 so no cleanup of the parent's (the staging folder, the output lock) runs in it. Any
 failure to fork, to compute or to answer makes :meth:`ForkedJob.result` return None, and
@@ -54,6 +55,20 @@ def _silence() -> None:
         os.dup2(null, fd)
     os.close(null)
     sys.stdout = sys.stderr = open(os.devnull, "w")  # noqa: SIM115 (lives until _exit)
+
+
+def _close_inherited(keep: set[int]) -> None:
+    """Close every file descriptor the child inherited but ``keep`` and 0-2: above all
+    the run's output lock (an ``flock`` lives as long as any copy of its descriptor), so
+    that a killed run's lock is free once the run is gone, whatever its child does."""
+    try:
+        fds = [int(n) for n in os.listdir("/proc/self/fd")]
+    except OSError:
+        return
+    for fd in fds:
+        if fd > 2 and fd not in keep:
+            with suppress(OSError):
+                os.close(fd)
 
 
 def _die_with(parent: int) -> None:
@@ -156,8 +171,7 @@ class ForkedJob:
         if pid == 0:  # the child: serve, then leave without any cleanup
             code = 1
             try:
-                os.close(req_w)
-                os.close(ans_r)
+                _close_inherited({req_r, ans_w})
                 _die_with(parent)
                 _silence()
                 _serve(jobs, (kind, args, kwargs), after, (req_r, ans_w))

@@ -221,3 +221,21 @@ def test_no_worker_interpreter_beside_the_fork(stack, alone_figures, tmp_path, m
     # without the fork, the late figure worker still starts
     pipeline.run_recording(stack, tmp_path / "out2", params=TWO, report=False)
     assert len(started) == 1
+
+
+def test_child_does_not_hold_the_parents_locks(tmp_path):
+    import fcntl
+
+    lock = tmp_path / "lock"
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT)
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    job = _fork.ForkedJob(JOBS, "sleep", 30)  # alive while the parent lets go
+    try:
+        time.sleep(0.3)  # the child has closed what it inherited
+        os.close(fd)  # the run is gone: its lock must be free at once
+        again = os.open(lock, os.O_RDWR)
+        fcntl.flock(again, fcntl.LOCK_EX | fcntl.LOCK_NB)  # raises if the child holds it
+        os.close(again)
+        assert job.alive
+    finally:
+        job.close()
