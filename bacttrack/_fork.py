@@ -191,12 +191,18 @@ class ForkedJob:
 
     @property
     def alive(self) -> bool:
-        """Started, not closed, and its child not exited."""
+        """Started, not closed, and its child not exited (an exited child is reaped here
+        and never signalled again: its PID may be another process's by then)."""
         if self.pid is None:
             return False
-        with suppress(ChildProcessError):
+        try:
             done, _ = os.waitpid(self.pid, os.WNOHANG)
-            return done == 0
+        except ChildProcessError:
+            done = self.pid
+        if done == 0:
+            return True
+        self.pid = None
+        self.close()
         return False
 
     def submit(self, kind: str, *args: Any, **kwargs: Any) -> bool:
@@ -232,13 +238,12 @@ class ForkedJob:
 
     def close(self) -> None:
         """End the child (a job in progress is abandoned; idempotent)."""
-        if self.pid is None:
-            return
         pid, self.pid = self.pid, None
-        with suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
-        with suppress(ChildProcessError):
-            os.waitpid(pid, 0)
+        if pid is not None:  # not reaped yet, so the PID is still our child's
+            with suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+            with suppress(ChildProcessError):
+                os.waitpid(pid, 0)
         if self._sender is not None:  # its write fails now that the child is gone
             self._sender.join()
             self._sender = None

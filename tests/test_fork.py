@@ -239,3 +239,16 @@ def test_child_does_not_hold_the_parents_locks(tmp_path):
         assert job.alive
     finally:
         job.close()
+
+
+def test_a_child_that_exited_is_reaped_and_never_signalled(monkeypatch):
+    job = _fork.ForkedJob({"exit": lambda: os._exit(0)}, "exit")
+    t0 = time.perf_counter()
+    while job.alive:  # reaps it once it has exited
+        assert time.perf_counter() - t0 < 10
+        time.sleep(0.01)
+    assert job.pid is None
+    kills = []
+    monkeypatch.setattr(os, "kill", lambda *a: kills.append(a))
+    job.close()  # its PID may be another process's by now
+    assert kills == [] and job.result() is None
