@@ -47,14 +47,18 @@ def can_fork() -> bool:
     return hasattr(os, "fork") and sys.platform.startswith("linux")
 
 
-def _silence() -> None:
-    """Point the child's stdout and stderr at the null device (the file descriptors and
-    Python's streams, which a caller may have replaced by objects of its own)."""
+def _silence(*, stderr: bool = True) -> None:
+    """Point the child's stdout (and ``stderr``) at the null device: the file descriptors
+    and Python's streams, which a caller may have replaced by objects of its own."""
+    fds = (1, 2) if stderr else (1,)
     null = os.open(os.devnull, os.O_WRONLY)
-    for fd in (1, 2):
+    for fd in fds:
         os.dup2(null, fd)
     os.close(null)
-    sys.stdout = sys.stderr = open(os.devnull, "w")  # noqa: SIM115 (lives until _exit)
+    sink = open(os.devnull, "w")  # noqa: SIM115 (lives until _exit)
+    sys.stdout = sink
+    if stderr:
+        sys.stderr = sink
 
 
 def _close_inherited(keep: set[int]) -> None:
@@ -142,6 +146,8 @@ class ForkedJob:
     ``started`` is False where the fork failed (or the platform cannot fork): then
     :meth:`result` returns None at once. ``after`` names a job (no arguments, no answer)
     the child runs once it has answered the first, e.g. imports for the jobs to come.
+    The child's stdout goes to the null device, and its stderr too unless
+    ``keep_stderr`` (for the progress lines of a job that is given a callback).
     """
 
     def __init__(
@@ -150,6 +156,7 @@ class ForkedJob:
         kind: str,
         *args: Any,
         after: str | None = None,
+        keep_stderr: bool = False,
         **kwargs: Any,
     ) -> None:
         self.pid: int | None = None
@@ -173,7 +180,7 @@ class ForkedJob:
             try:
                 _close_inherited({req_r, ans_w})
                 _die_with(parent)
-                _silence()
+                _silence(stderr=not keep_stderr)
                 _serve(jobs, (kind, args, kwargs), after, (req_r, ans_w))
                 code = 0
             except BaseException:

@@ -80,8 +80,12 @@ class WorkerSlot:
         drift: Any,
         reopen: dict[str, Any],
         before: threading.Thread | None = None,
+        progress: Callable[[int, int], None] | None = None,
     ) -> None:
         """Start tracking the green channel in a forked child (:mod:`bacttrack._fork`).
+
+        ``progress`` is the green channel's ``detect_channel`` progress callback (None: no
+        lines); the child calls it and writes its lines on the run's stderr.
 
         Only on 2 or more cores where no worker interpreter runs yet (from
         :data:`WORKER_MIN_CORES` cores the worker takes large recordings), for a
@@ -110,7 +114,11 @@ class WorkerSlot:
         )
         # then it readies the figures' code, to draw half of them beside this process
         after = "warm_figures" if self._plots != "none" else None
-        forked = ForkedJob(JOBS, "track", reopen, "green", after=after, **job)
+        if progress is not None:
+            job["progress"] = progress
+        forked = ForkedJob(
+            JOBS, "track", reopen, "green", after=after, keep_stderr=progress is not None, **job
+        )
         if forked.started:
             self.forked = forked
 

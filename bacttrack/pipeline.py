@@ -726,7 +726,14 @@ def run_recording(
             stack_params = stack_params.replace(split_shift_px=tuple(recording.split_shift_px))
         reopen = {"path": path, "red": red, "green": green, "params": stack_params}
         if fork_channels:  # before the hash thread: the fork copies no thread
-            worker.fork_green(recording, params, drift=drift, reopen=reopen, before=prefetch)
+            worker.fork_green(
+                recording,
+                params,
+                drift=drift,
+                reopen=reopen,
+                before=prefetch,
+                progress=None if progress is _silent else _every_tenth("green", progress),
+            )
         hashes = hash_inputs(recording.paths)
         result = analyse(
             recording,

@@ -252,3 +252,20 @@ def test_a_child_that_exited_is_reaped_and_never_signalled(monkeypatch):
     monkeypatch.setattr(os, "kill", lambda *a: kills.append(a))
     job.close()  # its PID may be another process's by now
     assert kills == [] and job.result() is None
+
+
+def test_green_progress_lines_come_from_the_child(stack, tmp_path):
+    import subprocess
+    import sys as _sys
+
+    cmd = [_sys.executable, "-m", "bacttrack.cli", "run", str(stack), "--threads", "2"]
+    cmd += ["--plots", "none", "--no-report"]
+    res = subprocess.run([*cmd, "--out", str(tmp_path / "a")], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    green = [line for line in res.stderr.splitlines() if "green: " in line and "detected" in line]
+    red = [line for line in res.stderr.splitlines() if "red: " in line and "detected" in line]
+    assert green and len(green) == len(red)  # each once, as for the red channel
+    quiet = subprocess.run(
+        [*cmd, "--out", str(tmp_path / "b"), "-q"], capture_output=True, text=True
+    )
+    assert quiet.returncode == 0 and "detected" not in quiet.stderr
