@@ -22,6 +22,13 @@ the image and the motion of one frame belong to one swimming state. Over the val
 suite (13 conditions, seeds 0-2) this raised the per-frame accuracy in every condition,
 0.9792 -> 0.9811 on average.
 
+A motor reversal shorter than the window (1-3 frames: push -> pull -> push) is averaged
+away by any of the windows; :func:`brief_reversals` finds it from the body's backward
+step where that is unmistakable, the frames inside it take the velocity of their own
+displacement, and the run is cut there (``modes.brief_reversal_frames``). Runs of such a
+cell were counted as one where the truth has two: over the suite this moved the share of
+runs per mode 2.12 -> 1.93 points from the truth (means of 13 conditions, seeds 0-2).
+
 Modes
 -----
 :func:`label_frames` computes P = r_body - r_bundle (``px_um, py_um, p_len_um``) and labels
@@ -165,6 +172,171 @@ def edge_preserving_velocity(
     return best_vx, best_vy
 
 
+# brief reversals (:func:`brief_reversals`): the clean line fits each side, in frames
+BRIEF_FIT_FRAMES = 4
+# a brief reversal must back up by at least this many sigmas of the displacement noise ...
+BRIEF_BACK_SIGMAS = 2.0
+# ... its backward speed lie within this factor of the speed around it (push and pull
+# speeds differ by about 1.5; a jump of the position by a merge or a glitch does not) ...
+BRIEF_SPEED_FACTOR = 3.0
+# ... and the two sides agree in heading (a longer reversal is a turn of runs.py)
+BRIEF_MIN_COS = 0.5
+# median of chi-square with 6 degrees of freedom over 6: the per-row noise estimates
+# (two 5-point fits of 3 degrees of freedom) are pooled by their median
+_CHI2_6_MEDIAN_RATIO = 0.8914
+
+
+# noise of the difference of two 4-point lines each extrapolated one frame, over that of
+# two positions: sqrt((1/4 + 2.5**2 / 5) / 1) = sqrt(1.5)
+_LINE_NOISE_RATIO = float(np.sqrt(1.5))
+
+
+def _line_at_end(group, frame, values, *, fps, lo, hi):
+    """Slope of the line over offsets ``lo..hi`` and its value at offset 0, per row."""
+    values = np.asarray(values, float)
+    slope, _, n = window_fit(group, frame, values, fps=fps, lo=lo, hi=hi)
+    mean_t = np.zeros(len(values))
+    mean_d = np.zeros(len(values))
+    for k in range(lo, hi + 1):
+        j = shifted_rows(group, frame, k)
+        ok = j >= 0
+        d = np.where(ok, values[np.where(ok, j, 0)] - values, np.nan)
+        ok &= np.isfinite(d)
+        mean_t += np.where(ok, k / fps, 0.0)
+        mean_d += np.where(ok, d, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        at0 = values + mean_d / n - slope * mean_t / n
+    return slope, at0, n
+
+
+def brief_reversals(
+    group: np.ndarray,
+    frame: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    *,
+    fps: float,
+    max_frames: int,
+    sigmas: float,
+    clear_um: float = 3.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Reversals shorter than the velocity window: ``(rows, lengths)``.
+
+    A cell whose motor reverses for a few frames and back (push -> pull -> push) backs up
+    by a fraction of a micrometre; a velocity window of 5 frames averages that away. A
+    brief reversal of ``m`` (1..``max_frames``) frames starts at the row ``s`` where the
+    displacement from frame ``s`` to ``s + m`` points against the heading that straight
+    line fits over :data:`BRIEF_FIT_FRAMES` frames before ``s`` and after ``s + m``
+    agree on. It is taken only where that is unmistakable:
+
+    - the backward displacement ``D`` exceeds :data:`BRIEF_BACK_SIGMAS` times the
+      displacement noise ``sigma_D`` (``sqrt(2)`` x the track's localisation noise, the
+      median over its rows of the residuals of 5-frame line fits), and lies ``sigmas`` x
+      ``sigma_D`` or more below the forward displacement the cell's speed predicts
+      (without a reversal, such a backward step is a ``sigmas``-sigma event);
+    - its backward speed is within :data:`BRIEF_SPEED_FACTOR` of the speed around it;
+    - the frames ``s - 4 .. s + m + 4`` are all there, and no other cell comes within
+      ``clear_um`` of the cell over them (touching bodies are one blob whose centre
+      jumps). The test is on the other cells' positions within ``clear_um`` + 1 µm of
+      the cell's position at ``s`` (a cell moves < 1 µm in those frames).
+
+    Overlapping candidates keep the one that backs up furthest. ``x, y`` are positions
+    relative to the flow (µm); rows need not be sorted. Returns the rows ``s`` and the
+    lengths ``m`` (int64 arrays).
+    """
+    n_rows = len(x)
+    empty = (np.empty(0, np.int64), np.empty(0, np.int64))
+    if max_frames < 1 or n_rows == 0:
+        return empty
+    w = BRIEF_FIT_FRAMES
+    # lines over the w frames before s and after s + m, the turning frames left out (a
+    # glitch of one position there moves neither), each evaluated at its turning frame
+    bx, bx0, nb = _line_at_end(group, frame, x, fps=fps, lo=-w, hi=-1)
+    by, by0, _ = _line_at_end(group, frame, y, fps=fps, lo=-w, hi=-1)
+    fx, fx0, nf = _line_at_end(group, frame, x, fps=fps, lo=1, hi=w)
+    fy, fy0, _ = _line_at_end(group, frame, y, fps=fps, lo=1, hi=w)
+    _, rx, nc = window_fit(group, frame, x, fps=fps, lo=-2, hi=2)
+    _, ry, _ = window_fit(group, frame, y, fps=fps, lo=-2, hi=2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var = np.where(nc == 5, (rx + ry) / 6.0, np.nan)
+    noise = pd.Series(var).groupby(group).transform("median").to_numpy() / _CHI2_6_MEDIAN_RATIO
+    sigma_d = np.sqrt(2.0 * noise)
+    cands = []
+    step_ok = np.ones(n_rows, bool)
+    for m in range(1, max_frames + 1):
+        j = shifted_rows(group, frame, m)
+        step_ok &= j >= 0  # every frame s+1 .. s+m is there
+        ok = step_ok & (nb == w)
+        jj = np.where(ok, j, 0)
+        ok &= nf[jj] == w
+        ux, uy = bx + fx[jj], by + fy[jj]
+        norm = np.hypot(ux, uy)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cos = (bx * fx[jj] + by * fy[jj]) / (np.hypot(bx, by) * np.hypot(fx[jj], fy[jj]))
+            d = ((x[jj] - x) * ux + (y[jj] - y) * uy) / norm
+            d_lines = ((fx0[jj] - bx0) * ux + (fy0[jj] - by0) * uy) / norm
+        speed = 0.5 * norm
+        back_speed = -d * fps / m
+        ok &= np.isfinite(d) & np.isfinite(sigma_d) & (cos > BRIEF_MIN_COS)
+        for back, sd in ((d, sigma_d), (d_lines, sigma_d * _LINE_NOISE_RATIO)):
+            ok &= back < -BRIEF_BACK_SIGMAS * sd
+            ok &= m * speed / fps - back > sigmas * sd
+        ok &= (back_speed <= BRIEF_SPEED_FACTOR * speed) & (
+            back_speed * BRIEF_SPEED_FACTOR >= speed
+        )
+        rows = np.flatnonzero(ok)
+        cands.extend(zip(d[rows], rows, np.full(len(rows), m), strict=True))
+    if not cands:
+        return empty
+    by_frame = np.argsort(frame, kind="stable")
+    sorted_frames = frame[by_frame]
+    taken: dict[int, list[tuple[int, int]]] = {}
+    out_rows, out_m = [], []
+    for _, r, m in sorted(cands):
+        g, f0 = int(group[r]), int(frame[r])
+        spans = taken.setdefault(g, [])
+        if any(f0 <= b and a <= f0 + m for a, b in spans):
+            continue
+        # beside another cell the two bodies blur into one blob and its centre jumps
+        lo, hi = np.searchsorted(sorted_frames, [f0 - w, f0 + m + w + 1])
+        near = by_frame[lo:hi]
+        near = near[group[near] != g]
+        if len(near) and np.hypot(x[near] - x[r], y[near] - y[r]).min() < clear_um + 1.0:
+            continue
+        spans.append((f0, f0 + int(m)))
+        out_rows.append(int(r))
+        out_m.append(int(m))
+    order = np.argsort(out_rows)
+    return np.asarray(out_rows, np.int64)[order], np.asarray(out_m, np.int64)[order]
+
+
+#: private column of :func:`add_velocity`: True where a run must start (the frames after
+#: the two turns of a brief reversal); :func:`bacttrack.runs.split_runs` consumes it
+RUN_CUT_COLUMN = "_run_cut"
+
+
+def _apply_brief(group, frame, x, y, vx, vy, rows, lengths, *, fps):
+    """Velocities inside brief reversals from their own displacement, and the run cuts.
+
+    The frames strictly inside a reversal of ``m`` frames (``s + 1 .. s + m - 1``) move
+    backwards on both sides, whatever convention dates a displacement; the turning frames
+    ``s`` and ``s + m`` keep their windows' velocity. Runs start at ``s + 1`` and ``s + m``.
+    """
+    vx, vy = vx.copy(), vy.copy()
+    cut = np.zeros(len(x), bool)
+    if not len(rows):
+        return vx, vy, cut
+    ahead = [shifted_rows(group, frame, k)[rows] for k in range(int(lengths.max()) + 1)]
+    for i, (s, m) in enumerate(zip(rows, lengths, strict=True)):
+        j = ahead[m][i]
+        v = ((x[j] - x[s]) * fps / m, (y[j] - y[s]) * fps / m)
+        for k in range(1, int(m)):
+            vx[ahead[k][i]], vy[ahead[k][i]] = v
+        cut[ahead[1][i]] = True
+        cut[j] = True
+    return vx, vy, cut
+
+
 def add_velocity(
     paired: pd.DataFrame, *, fps: float, drift: Drift, params: ModeParams
 ) -> pd.DataFrame:
@@ -210,6 +382,19 @@ def add_velocity(
     else:
         vx = local_slope(group, frame, x, fps=fps, half_width=h)
         vy = local_slope(group, frame, y, fps=fps, half_width=h)
+    if params.brief_reversal_frames > 0:
+        t = frame / fps
+        rows, lengths = brief_reversals(
+            group,
+            frame,
+            x - drift.vx_um_s * t,
+            y - drift.vy_um_s * t,
+            fps=fps,
+            max_frames=params.brief_reversal_frames,
+            sigmas=params.brief_reversal_sigmas,
+        )
+        vx, vy, cut = _apply_brief(group, frame, x, y, vx, vy, rows, lengths, fps=fps)
+        out[RUN_CUT_COLUMN] = cut
     if "time_s" not in out.columns:
         out["time_s"] = frame / fps
     out["vx_um_s"] = vx - drift.vx_um_s

@@ -530,6 +530,12 @@ class ModeParams(_Params):
     # "centred": the plain centred least-squares window
     velocity_method: str = "edge-preserving"
     passive_spread_factor: float = 2.0  # passive if |v_rel| < factor * calibration spread
+    # reversals of 1 .. this many frames (shorter than the velocity window) are found from
+    # the body's backward step and end the run (modes.brief_reversals); 0 disables
+    brief_reversal_frames: int = 3
+    # ... where such a step is this many sigmas of the displacement noise from the
+    # forward step the cell's speed predicts
+    brief_reversal_sigmas: float = 5.0
 
     def validate(self) -> None:
         _check(self.wrap_threshold_um > 0, "wrap_threshold_um", "must be > 0")
@@ -540,6 +546,10 @@ class ModeParams(_Params):
             "must be 'edge-preserving' or 'centred'",
         )
         _check(self.passive_spread_factor >= 0, "passive_spread_factor", "must be >= 0")
+        _check(
+            self.brief_reversal_frames >= 0, "brief_reversal_frames", "must be >= 0 (0 disables)"
+        )
+        _check(self.brief_reversal_sigmas > 0, "brief_reversal_sigmas", "must be > 0")
 
 
 @dataclass(frozen=True)

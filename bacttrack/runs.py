@@ -26,6 +26,10 @@ A cell's rows (sorted by frame) are cut into runs *before* any run's mode is dec
    ``turn_window_frames`` frames of a turn cut is dropped (the turn cut locates the same
    event, e.g. a reversal that turns a pusher into a puller).
 
+4. **Brief reversals**: where :func:`bacttrack.modes.add_velocity` found a reversal shorter
+   than its velocity window (its private column ``_run_cut``, consumed here), runs start
+   after each of its two turning frames.
+
 A gap cut is undone where the cell was only lost for a while: two runs either side of a
 gap of at most ``max_bridge_frames`` frames, with the same label and mean velocities within
 ``reversal_angle_deg`` of each other, are one run (:func:`bridge_gaps`).
@@ -47,6 +51,7 @@ import pandas as pd
 
 from ._schema import MODES, require_columns, shifted_rows
 from ._schema import RUN_TABLE_COLUMNS as RUN_COLUMNS
+from .modes import RUN_CUT_COLUMN
 from .params import RunParams
 
 _UNKNOWN = MODES.index("unknown")
@@ -370,6 +375,8 @@ def split_runs(
     is_start = new_cell | gap
     is_start[turns] = True
     is_start[labels] = True
+    if RUN_CUT_COLUMN in f:  # brief reversals (bacttrack.modes.brief_reversals)
+        is_start |= f[RUN_CUT_COLUMN].fillna(False).to_numpy(bool)
     run = np.cumsum(is_start) - 1
     runs = _run_table(run, cell, frame, codes, speed, fps=fps, min_known=params.min_labelled_frames)
 
@@ -398,6 +405,6 @@ def split_runs(
     rid[order] = new_id[run] if len(run) else rid[order]
     run_id = pd.array(rid, dtype="Int64")
     run_id[rid < 0] = pd.NA
-    out = frames.copy()
+    out = frames.drop(columns=[RUN_CUT_COLUMN], errors="ignore")
     out["run_id"] = run_id
     return out, runs[RUN_COLUMNS]

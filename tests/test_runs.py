@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from bacttrack.drift import Drift
-from bacttrack.modes import add_velocity, label_frames
+from bacttrack.modes import add_velocity, brief_reversals, label_frames
 from bacttrack.params import ModeParams, RunParams
 from bacttrack.runs import RUN_COLUMNS, smooth_blocks, split_runs
 
@@ -247,3 +247,104 @@ def test_reversal_cut_lands_on_the_kink():
         assert len(runs) == 2
         errors.append(int(runs.start_frame.iloc[1]) - 100)
     assert set(errors) <= {0, 1}
+
+
+# --------------------------------------------------------------------------- brief reversals
+
+
+def brief(m, *, back=-16.6, noise=0.02, seed=0, n=60):
+    """A pusher at 25 µm/s that backs up at ``back`` µm/s for ``m`` frames from frame n."""
+    v = np.vstack([const((25, 0), n), const((back, 0), m), const((25, 0), n)])
+    return v, const((2.2, 0), len(v))
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+@pytest.mark.parametrize("seed", range(3))
+def test_brief_reversal_ends_the_run(m, seed):
+    # a motor reversal shorter than the velocity window: the window averages it away
+    # and the run smoothing absorbs the flicker, so the two push runs become one
+    v, p = brief(m, seed=seed)
+    frames = path_frames(v, p, seed=seed, noise=(0.02, 0.1))
+    out, runs = split_runs(frames, fps=FPS, params=PARAMS)
+    assert runs["mode"].tolist() == ["push", "push"]
+    assert runs.start_frame.iloc[1] == 60 + m  # the second turning frame starts the run
+    assert runs.end_frame.iloc[0] == 60
+    # frames strictly inside the reversal move backwards on both sides: pull
+    assert frames.set_index("frame").loc[61 : 59 + m, "mode"].eq("pull").all()
+    assert "_run_cut" not in out.columns
+
+
+def test_brief_reversal_can_be_turned_off():
+    v, p = brief(2)
+    frames = path_frames(v, p, noise=(0.02, 0.1))
+    off = ModeParams(brief_reversal_frames=0)
+    frames = label_frames(
+        add_velocity(
+            frames[["cell_id", "frame", "x_um", "y_um", "flag_x_um", "flag_y_um"]],
+            fps=FPS,
+            drift=Drift.zero(),
+            params=off,
+        ),
+        drift=Drift.zero(),
+        params=off,
+    )
+    _, runs = split_runs(frames, fps=FPS, params=PARAMS)
+    assert runs["mode"].tolist() == ["push"]
+
+
+def _reversals(table):
+    group = pd.factorize(table["cell_id"])[0]
+    rows, lengths = brief_reversals(
+        group,
+        table["frame"].to_numpy(),
+        table["x_um"].to_numpy(float),
+        table["y_um"].to_numpy(float),
+        fps=FPS,
+        max_frames=3,
+        sigmas=ModeParams().brief_reversal_sigmas,
+    )
+    return table["frame"].to_numpy()[rows].tolist(), lengths.tolist()
+
+
+@pytest.mark.parametrize("jump_um", [-0.4, 0.4])
+def test_a_glitch_of_one_position_is_no_reversal(jump_um):
+    rng = np.random.default_rng(1)
+    f = np.arange(120)
+    t = pd.DataFrame({"cell_id": 0, "frame": f, "x_um": 0.25 * f + rng.normal(0, 0.02, 120)})
+    t["y_um"] = rng.normal(0, 0.02, 120)
+    t.loc[60, "x_um"] += jump_um  # a merge or a hot pixel moves one centre
+    assert _reversals(t) == ([], [])
+    # the same cell that does back up for one frame is found
+    x = np.concatenate([0.25 * f[:61], 0.25 * 60 - 0.166 + 0.25 * (f[61:] - 61)])
+    t["x_um"] = x + rng.normal(0, 0.02, 120)
+    assert _reversals(t) == ([60], [1])
+
+
+@pytest.mark.parametrize("gap_um, found", [(2.0, False), (10.0, True)])
+def test_brief_reversal_beside_another_cell_is_left(gap_um, found):
+    v, p = brief(2)
+    one = path_frames(v, p, noise=(0.02, 0.1))[["cell_id", "frame", "x_um", "y_um"]]
+    other = one.assign(cell_id=1, y_um=one["y_um"] + gap_um, x_um=0.25 * one["frame"])
+    got = _reversals(pd.concat([one, other], ignore_index=True))
+    assert got == (([60], [2]) if found else ([], []))
+
+
+def test_no_brief_reversals_in_straight_noisy_swimmers():
+    # 40 swimmers x 300 frames at 5-30 µm/s with 0.05 µm localisation noise: a backward
+    # step 5 sigmas from the forward one is a 3e-7 event, so none is expected
+    rng = np.random.default_rng(3)
+    parts = []
+    for c in range(40):
+        a, speed = rng.uniform(0, 2 * np.pi), rng.uniform(5, 30)
+        f = np.arange(300)
+        parts.append(
+            pd.DataFrame(
+                {
+                    "cell_id": c,
+                    "frame": f,
+                    "x_um": 20 * c + speed * np.cos(a) * f / FPS + rng.normal(0, 0.05, 300),
+                    "y_um": speed * np.sin(a) * f / FPS + rng.normal(0, 0.05, 300),
+                }
+            )
+        )
+    assert _reversals(pd.concat(parts, ignore_index=True)) == ([], [])
