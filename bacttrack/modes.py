@@ -56,8 +56,49 @@ def _window_half_width(window_frames: int) -> int:
     return max(1, (int(window_frames) - 1) // 2)
 
 
+class RowShifts:
+    """``shifted_rows(group, frame, k)`` for any offset ``k``, each computed once."""
+
+    def __init__(self, group: np.ndarray, frame: np.ndarray) -> None:
+        self.group, self.frame = group, frame
+        self._rows: dict[int, np.ndarray] = {}
+
+    def __call__(self, k: int) -> np.ndarray:
+        if k not in self._rows:
+            self._rows[k] = shifted_rows(self.group, self.frame, k)
+        return self._rows[k]
+
+
+def _window_sums(
+    values: np.ndarray, shifts: RowShifts, *, fps: float, lo: int, hi: int
+) -> np.ndarray:
+    """(6, N) sums n, t, tt, d, td, dd over offsets lo..hi (d = value there - value here)."""
+    sums = np.zeros((6, len(values)))
+    for k in range(lo, hi + 1):
+        j = shifts(k)
+        ok = j >= 0
+        d = np.where(ok, values[np.where(ok, j, 0)] - values, np.nan)
+        ok &= np.isfinite(d)
+        d0 = np.where(ok, d, 0.0)
+        t = k / fps
+        sums[0] += ok
+        sums[1] += ok * t
+        sums[2] += ok * t * t
+        sums[3] += d0
+        sums[4] += t * d0
+        sums[5] += d0 * d0
+    return sums
+
+
 def window_fit(
-    group: np.ndarray, frame: np.ndarray, values: np.ndarray, *, fps: float, lo: int, hi: int
+    group: np.ndarray,
+    frame: np.ndarray,
+    values: np.ndarray,
+    *,
+    fps: float,
+    lo: int,
+    hi: int,
+    shifts: RowShifts | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Least-squares line of ``values`` against time over frames ``f+lo .. f+hi``.
 
@@ -71,6 +112,8 @@ def window_fit(
         Frame rate; times are ``frame / fps``.
     lo, hi : int
         Frame offsets (inclusive) of the window, e.g. ``-2, 2`` centred.
+    shifts : RowShifts, optional
+        The row lookups of ``group, frame``, shared between calls.
 
     Returns
     -------
@@ -79,20 +122,13 @@ def window_fit(
         sum of squares of the fit and number of points, per row.
     """
     values = np.asarray(values, dtype=float)
-    sums = np.zeros((6, len(values)))  # n, sum t, sum tt, sum d, sum td, sum dd
-    for k in range(lo, hi + 1):
-        j = shifted_rows(group, frame, k)
-        ok = j >= 0
-        d = np.where(ok, values[np.where(ok, j, 0)] - values, np.nan)
-        ok &= np.isfinite(d)
-        d0 = np.where(ok, d, 0.0)
-        t = k / fps
-        sums[0] += ok
-        sums[1] += ok * t
-        sums[2] += ok * t * t
-        sums[3] += d0
-        sums[4] += t * d0
-        sums[5] += d0 * d0
+    shifts = shifts or RowShifts(group, frame)
+    slope, rss, n, _ = _fit_sums(values, _window_sums(values, shifts, fps=fps, lo=lo, hi=hi))
+    return slope, rss, n
+
+
+def _fit_sums(values: np.ndarray, sums: np.ndarray):
+    """Slope, rss, n and the line's value at offset 0 from :func:`_window_sums`."""
     n, st, stt, sd, std, sdd = sums
     den = n * stt - st * st
     good = (n >= 2) & (den > 0) & np.isfinite(values)
@@ -100,7 +136,14 @@ def window_fit(
         slope = (n * std - st * sd) / den
         sxy = std - st * sd / n
         rss = (sdd - sd * sd / n) - slope * sxy
-    return np.where(good, slope, np.nan), np.where(good, np.maximum(rss, 0.0), np.nan), n
+        at0 = values + (sd - slope * st) / n
+    nan = np.nan
+    return (
+        np.where(good, slope, nan),
+        np.where(good, np.maximum(rss, 0.0), nan),
+        n,
+        np.where(good, at0, nan),
+    )
 
 
 def local_slope(
@@ -123,6 +166,7 @@ def edge_preserving_velocity(
     fps: float,
     half_width: int,
     state: np.ndarray | None = None,
+    shifts: RowShifts | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """2-D velocity from the best of a centred, a backward and a forward window.
 
@@ -139,10 +183,11 @@ def edge_preserving_velocity(
     the unchanged side: the motion and the image of one frame belong to one swimming state.
     """
     h = half_width
+    shifts = shifts or RowShifts(group, frame)
     side = np.zeros(len(x), np.int8)  # -1: backward only, +1: forward only
     if state is not None:
         state = np.asarray(state)
-        before, after = (shifted_rows(group, frame, k) for k in (-1, 1))
+        before, after = shifts(-1), shifts(1)
         known = state >= 0
         sb = np.where(before >= 0, state[np.maximum(before, 0)], -1)
         sa = np.where(after >= 0, state[np.maximum(after, 0)], -1)
@@ -152,8 +197,8 @@ def edge_preserving_velocity(
         side[same_a & (sb >= 0) & ~same_b] = 1
     best_vx = best_vy = best_cost = None
     for lo, hi in ((-h, h), (-2 * h, 0), (0, 2 * h)):
-        vx, rx, n = window_fit(group, frame, x, fps=fps, lo=lo, hi=hi)
-        vy, ry, _ = window_fit(group, frame, y, fps=fps, lo=lo, hi=hi)
+        vx, rx, n = window_fit(group, frame, x, fps=fps, lo=lo, hi=hi, shifts=shifts)
+        vy, ry, _ = window_fit(group, frame, y, fps=fps, lo=lo, hi=hi, shifts=shifts)
         with np.errstate(invalid="ignore", divide="ignore"):
             cost = (rx + ry) / np.maximum(n - 2, 0)
         cost = np.where((n >= 3) & np.isfinite(vx) & np.isfinite(vy), cost, np.inf)
@@ -191,21 +236,10 @@ _CHI2_6_MEDIAN_RATIO = 0.8914
 _LINE_NOISE_RATIO = float(np.sqrt(1.5))
 
 
-def _line_at_end(group, frame, values, *, fps, lo, hi):
+def _line_at_end(values, shifts, *, fps, lo, hi):
     """Slope of the line over offsets ``lo..hi`` and its value at offset 0, per row."""
     values = np.asarray(values, float)
-    slope, _, n = window_fit(group, frame, values, fps=fps, lo=lo, hi=hi)
-    mean_t = np.zeros(len(values))
-    mean_d = np.zeros(len(values))
-    for k in range(lo, hi + 1):
-        j = shifted_rows(group, frame, k)
-        ok = j >= 0
-        d = np.where(ok, values[np.where(ok, j, 0)] - values, np.nan)
-        ok &= np.isfinite(d)
-        mean_t += np.where(ok, k / fps, 0.0)
-        mean_d += np.where(ok, d, 0.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        at0 = values + mean_d / n - slope * mean_t / n
+    slope, _, n, at0 = _fit_sums(values, _window_sums(values, shifts, fps=fps, lo=lo, hi=hi))
     return slope, at0, n
 
 
@@ -219,6 +253,7 @@ def brief_reversals(
     max_frames: int,
     sigmas: float,
     clear_um: float = 3.0,
+    shifts: RowShifts | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Reversals shorter than the velocity window: ``(rows, lengths)``.
 
@@ -249,14 +284,15 @@ def brief_reversals(
     if max_frames < 1 or n_rows == 0:
         return empty
     w = BRIEF_FIT_FRAMES
+    shifts = shifts or RowShifts(group, frame)
     # lines over the w frames before s and after s + m, the turning frames left out (a
     # glitch of one position there moves neither), each evaluated at its turning frame
-    bx, bx0, nb = _line_at_end(group, frame, x, fps=fps, lo=-w, hi=-1)
-    by, by0, _ = _line_at_end(group, frame, y, fps=fps, lo=-w, hi=-1)
-    fx, fx0, nf = _line_at_end(group, frame, x, fps=fps, lo=1, hi=w)
-    fy, fy0, _ = _line_at_end(group, frame, y, fps=fps, lo=1, hi=w)
-    _, rx, nc = window_fit(group, frame, x, fps=fps, lo=-2, hi=2)
-    _, ry, _ = window_fit(group, frame, y, fps=fps, lo=-2, hi=2)
+    bx, bx0, nb = _line_at_end(x, shifts, fps=fps, lo=-w, hi=-1)
+    by, by0, _ = _line_at_end(y, shifts, fps=fps, lo=-w, hi=-1)
+    fx, fx0, nf = _line_at_end(x, shifts, fps=fps, lo=1, hi=w)
+    fy, fy0, _ = _line_at_end(y, shifts, fps=fps, lo=1, hi=w)
+    _, rx, nc = window_fit(group, frame, x, fps=fps, lo=-2, hi=2, shifts=shifts)
+    _, ry, _ = window_fit(group, frame, y, fps=fps, lo=-2, hi=2, shifts=shifts)
     with np.errstate(invalid="ignore", divide="ignore"):
         var = np.where(nc == 5, (rx + ry) / 6.0, np.nan)
     noise = pd.Series(var).groupby(group).transform("median").to_numpy() / _CHI2_6_MEDIAN_RATIO
@@ -264,7 +300,7 @@ def brief_reversals(
     cands = []
     step_ok = np.ones(n_rows, bool)
     for m in range(1, max_frames + 1):
-        j = shifted_rows(group, frame, m)
+        j = shifts(m)
         step_ok &= j >= 0  # every frame s+1 .. s+m is there
         ok = step_ok & (nb == w)
         jj = np.where(ok, j, 0)
@@ -315,7 +351,7 @@ def brief_reversals(
 RUN_CUT_COLUMN = "_run_cut"
 
 
-def _apply_brief(group, frame, x, y, vx, vy, rows, lengths, *, fps):
+def _apply_brief(group, frame, x, y, vx, vy, rows, lengths, *, fps, shifts=None):
     """Velocities inside brief reversals from their own displacement, and the run cuts.
 
     The frames strictly inside a reversal of ``m`` frames (``s + 1 .. s + m - 1``) move
@@ -326,7 +362,8 @@ def _apply_brief(group, frame, x, y, vx, vy, rows, lengths, *, fps):
     cut = np.zeros(len(x), bool)
     if not len(rows):
         return vx, vy, cut
-    ahead = [shifted_rows(group, frame, k)[rows] for k in range(int(lengths.max()) + 1)]
+    shifts = shifts or RowShifts(group, frame)
+    ahead = [shifts(k)[rows] for k in range(int(lengths.max()) + 1)]
     for i, (s, m) in enumerate(zip(rows, lengths, strict=True)):
         j = ahead[m][i]
         v = ((x[j] - x[s]) * fps / m, (y[j] - y[s]) * fps / m)
@@ -369,6 +406,7 @@ def add_velocity(
     frame = out["frame"].to_numpy(dtype=np.int64)
     h = _window_half_width(params.velocity_window_frames)
     x, y = out["x_um"].to_numpy(float), out["y_um"].to_numpy(float)
+    shifts = RowShifts(group, frame)  # every fit below looks rows up through it
     if params.velocity_method == "edge-preserving":
         state = None
         if {"flag_x_um", "flag_y_um"} <= set(out.columns):
@@ -378,10 +416,12 @@ def add_velocity(
             state = np.where(
                 np.isfinite(p_len), (p_len < params.wrap_threshold_um).astype(np.int8), -1
             )
-        vx, vy = edge_preserving_velocity(group, frame, x, y, fps=fps, half_width=h, state=state)
+        vx, vy = edge_preserving_velocity(
+            group, frame, x, y, fps=fps, half_width=h, state=state, shifts=shifts
+        )
     else:
-        vx = local_slope(group, frame, x, fps=fps, half_width=h)
-        vy = local_slope(group, frame, y, fps=fps, half_width=h)
+        vx = window_fit(group, frame, x, fps=fps, lo=-h, hi=h, shifts=shifts)[0]
+        vy = window_fit(group, frame, y, fps=fps, lo=-h, hi=h, shifts=shifts)[0]
     if params.brief_reversal_frames > 0:
         t = frame / fps
         rows, lengths = brief_reversals(
@@ -392,8 +432,11 @@ def add_velocity(
             fps=fps,
             max_frames=params.brief_reversal_frames,
             sigmas=params.brief_reversal_sigmas,
+            shifts=shifts,
         )
-        vx, vy, cut = _apply_brief(group, frame, x, y, vx, vy, rows, lengths, fps=fps)
+        vx, vy, cut = _apply_brief(
+            group, frame, x, y, vx, vy, rows, lengths, fps=fps, shifts=shifts
+        )
         out[RUN_CUT_COLUMN] = cut
     if "time_s" not in out.columns:
         out["time_s"] = frame / fps

@@ -33,6 +33,10 @@ def test_invalid_value_names_parameter():
         ModeParams(wrap_threshold_um=-1)
     with pytest.raises(ParameterError, match="min_area_px"):
         DetectParams(min_area_px=0)
+    with pytest.raises(ParameterError, match="brief_reversal_frames"):
+        ModeParams(brief_reversal_frames=-1)
+    with pytest.raises(ParameterError, match="brief_reversal_sigmas"):
+        ModeParams(brief_reversal_sigmas=0.0)
 
 
 def test_sections_merge_over_channel_defaults():
