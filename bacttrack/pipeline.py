@@ -333,7 +333,7 @@ def single_channel_frames(
 ) -> pd.DataFrame:
     """frames for a one-channel input: tracking, velocities and θ; no pairing or modes."""
     from .angles import add_angles
-    from .modes import add_velocity
+    from .modes import RUN_CUT_COLUMN, add_velocity
 
     paired = tracks_red[["track_id", "frame", "x_um", "y_um"]].rename(
         columns={"track_id": "cell_id"}
@@ -342,6 +342,7 @@ def single_channel_frames(
     paired["flag_y_um"] = np.nan
     paired["green_track_id"] = pd.array([pd.NA] * len(paired), dtype="Int64")
     table = add_velocity(paired, fps=fps, drift=drift, params=params.modes)
+    table = table.drop(columns=[RUN_CUT_COLUMN], errors="ignore")  # no runs without modes
     table["p_len_um"] = np.nan
     table["mode"] = "unknown"
     table["run_id"] = pd.array([pd.NA] * len(table), dtype="Int64")

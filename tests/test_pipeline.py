@@ -166,3 +166,16 @@ def test_side_by_side_with_given_shift(tmp_path):
     print("side-by-side:", green["rmse_isolated_um"], s["frame_accuracy"])
     assert green["rmse_isolated_um"] <= 0.12
     assert s["frame_accuracy"] >= 0.9
+
+
+def test_one_channel_input_has_the_contract_columns_and_no_runs(tmp_path):
+    from bacttrack._schema import FRAME_COLUMNS
+
+    rec = draw_recording(shape=(160, 160), n_frames=60, n_cells=4, seed=3, single_channel=True)
+    write_recording(rec, tmp_path / "one")
+    result = analyse(open_input(tmp_path / "one.tif"), params=PipelineParams(), with_stats=False)
+    cols = list(result.frames.columns)
+    assert cols[: len(FRAME_COLUMNS)] == FRAME_COLUMNS
+    assert not [c for c in cols if c.startswith("_")]  # no private column reaches the CSV
+    assert len(result.frames) and len(result.runs) == 0
+    assert result.frames["mode"].eq("unknown").all()
