@@ -270,10 +270,10 @@ def brief_reversals(
       ``sigma_D`` or more below the forward displacement the cell's speed predicts
       (without a reversal, such a backward step is a ``sigmas``-sigma event);
     - its backward speed is within :data:`BRIEF_SPEED_FACTOR` of the speed around it;
-    - the frames ``s - 4 .. s + m + 4`` are all there, and no other cell comes within
-      ``clear_um`` of the cell over them (touching bodies are one blob whose centre
-      jumps). The test is on the other cells' positions within ``clear_um`` + 1 µm of
-      the cell's position at ``s`` (a cell moves < 1 µm in those frames).
+    - the frames ``s - 4 .. s + m + 4`` are all there, and in none of them is another
+      cell within ``clear_um`` + 1 µm of where the cell is at ``s`` (touching bodies
+      are one blob whose centre jumps; the extra 1 µm is about how far a swimmer moves
+      in the 4 frames either side).
 
     Overlapping candidates keep the one that backs up furthest. ``x, y`` are positions
     relative to the flow (µm); rows need not be sorted. Returns the rows ``s`` and the
