@@ -261,12 +261,52 @@ def _candidates(red: pd.DataFrame, green: pd.DataFrame, params: PairParams) -> _
             mixed = np.logaddexp(np.log(w) + axis_ll, np.log1p(-w) + uniform)
         geo = np.where(known, mixed, uniform)
         on_axis = ~known | (off <= 2.0 * sig)
+    if params.bundle_axis_weight > 0 and "orientation_deg" in green.columns and len(ri):
+        geo = geo + _bundle_axis_ll(red, green, ri, gj, d, params)
     geo = geo - np.log(rho)
     deg_r = np.bincount(ri, minlength=len(red))
     deg_g = np.bincount(gj, minlength=len(green))
     unamb = (deg_r[ri] == 1) & (deg_g[gj] == 1) & on_axis
     frame = red["frame"].to_numpy()[ri]
     return _Candidates(ri, gj, d, geo, frame, unamb)
+
+
+def _bundle_axis_ll(
+    red: pd.DataFrame,
+    green: pd.DataFrame,
+    ri: np.ndarray,
+    gj: np.ndarray,
+    d: np.ndarray,
+    params: PairParams,
+) -> np.ndarray:
+    """Log-likelihood ratio of the bundle's own axis pointing back at the body.
+
+    A push or pull bundle is a helix coaxial with its body, so the long axis of its
+    detection (``orientation_deg``) lies along P; a neighbour's bundle beside the body
+    points anywhere. The angle phi in [0, pi/2] between the bundle axis and P is
+    half-normal (``bundle_axis_sigma_deg``, widened by the bundle centre's across-axis
+    spread over |P|: no information at a wrapped cell's short P) against uniform
+    (``2 / pi``), mixed by how elongated the detection is: ``bundle_axis_weight`` from
+    ``bundle_axis_full_aspect`` x as long as wide, nothing for a round blob. The body's
+    own shape does not enter, so a round merged body still gets this cue.
+    """
+    b = np.radians(green["orientation_deg"].to_numpy(float)[gj])
+    px = green["x_um"].to_numpy()[gj] - red["x_um"].to_numpy()[ri]
+    py = green["y_um"].to_numpy()[gj] - red["y_um"].to_numpy()[ri]
+    phi = np.abs(np.arctan2(py, px) - b) % np.pi
+    phi = np.minimum(phi, np.pi - phi)
+    sig = np.hypot(
+        np.radians(params.bundle_axis_sigma_deg), np.arctan2(AXIS_SIGMA_UM, np.maximum(d, 1e-6))
+    )
+    half_normal = np.sqrt(2.0 / np.pi) / sig * np.exp(-0.5 * (phi / sig) ** 2)
+    uniform = 2.0 / np.pi
+    w = np.full(len(ri), params.bundle_axis_weight)
+    if {"major_um", "minor_um"} <= set(green.columns):
+        aspect = (green["major_um"].to_numpy(float) / green["minor_um"].to_numpy(float))[gj]
+        trust = np.clip((aspect - 1.0) / (params.bundle_axis_full_aspect - 1.0), 0.0, 1.0)
+        w = w * np.where(np.isfinite(trust), trust, 0.0)
+    ll = np.log(w * half_normal + (1.0 - w) * uniform) - np.log(uniform)
+    return np.where(np.isfinite(ll), ll, 0.0)
 
 
 def _bundle_density(ri: np.ndarray, n_red: int, radius: float) -> float:

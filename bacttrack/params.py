@@ -425,6 +425,12 @@ class PairParams(_Params):
     # as wide; rounder bodies give their axis less weight, a round one none
     axis_weight: float = 1.0
     axis_full_aspect: float = 1.6
+    # the bundle's own long axis (green orientation_deg): a push/pull helix is coaxial with
+    # its body, so its axis points back along P. Angle spread, weight (0 disables) and the
+    # aspect from which a detection's axis is fully trusted (a helix 3.5 µm x ~1 µm blurred)
+    bundle_axis_sigma_deg: float = 15.0
+    bundle_axis_weight: float = 1.0
+    bundle_axis_full_aspect: float = 3.0
     min_log_ratio: float = 0.0  # a pair needs a log-likelihood ratio above this
     track_window_frames: int = 10  # ± frames of the track-consistency term
     track_weight: float = 1.0  # 0 disables the smoothing over the cell's track
@@ -489,6 +495,17 @@ class PairParams(_Params):
             self.axis_full_aspect >= 1,
             "axis_full_aspect",
             "must be >= 1 (major / minor axis; 1 trusts every body's axis fully)",
+        )
+        _check(self.bundle_axis_sigma_deg > 0, "bundle_axis_sigma_deg", "must be > 0 (degrees)")
+        _check(
+            0 <= self.bundle_axis_weight <= 1,
+            "bundle_axis_weight",
+            "must be within [0, 1] (0 disables the bundle-axis cue)",
+        )
+        _check(
+            self.bundle_axis_full_aspect > 1,
+            "bundle_axis_full_aspect",
+            "must be > 1 (major / minor axis of a bundle detection)",
         )
         _check(self.track_window_frames >= 1, "track_window_frames", "must be >= 1")
         _check(self.track_weight >= 0, "track_weight", "must be >= 0 (0 disables)")

@@ -209,6 +209,36 @@ def test_body_axis_resolves_interleaved_neighbours():
     assert own_fraction(pair_tracks(red, green, params=off), truth) < 0.5
 
 
+def test_bundle_axis_resolves_interleaved_neighbours_without_a_body_axis():
+    """The same trap with round bodies (no usable body axis, e.g. two touching cells):
+    each bundle's own long axis, coaxial with its body, points back at its cell."""
+    rng = np.random.default_rng(9)
+    cells = [
+        (0, 10, *cell_tracks((0.0, 0.0), (20.0, 0.0), (2.4, 0.0), 100, rng=rng)),
+        (1, 11, *cell_tracks((-1.2, 1.3), (20.0, 0.0), (-2.4, 0.0), 100, rng=rng)),
+    ]
+    truth = {0: 10, 1: 11}
+    red, green = tables(cells)
+    assert own_fraction(pair_tracks(red, green, params=PARAMS), truth) < 0.5
+    green = green.assign(
+        orientation_deg=rng.normal(0.0, 5.0, len(green)), major_um=3.5, minor_um=1.0
+    )
+    assert own_fraction(pair_tracks(red, green, params=PARAMS), truth) >= 0.99
+    off = PARAMS.replace(bundle_axis_weight=0.0)
+    assert own_fraction(pair_tracks(red, green, params=off), truth) < 0.5
+    # a round bundle blob's orientation means nothing: the trap again
+    round_ = green.assign(major_um=1.0, minor_um=0.98)
+    assert own_fraction(pair_tracks(red, round_, params=PARAMS), truth) < 0.5
+
+
+def test_bundle_axis_parameters_are_validated():
+    for bad in ({"bundle_axis_sigma_deg": 0.0}, {"bundle_axis_weight": 1.5}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            PairParams(**bad)
+    with pytest.raises(ValueError, match="bundle_axis_full_aspect"):
+        PairParams(bundle_axis_full_aspect=1.0)
+
+
 # ----------------------------------------------------------------- no guessed distance
 
 
