@@ -15,7 +15,10 @@ bodies (per µm², at least one per search disc). Without an orientation the ang
 uniform (``1 / (2 pi |P|)``); with one, the axis density is mixed with that uniform one,
 the axis weighing ``axis_weight`` for a body ``axis_full_aspect`` times as long as wide
 or more and less for rounder ones, nothing for a round blob (two touching bodies, a tilted
-or defocused cell), whose measured orientation means nothing.
+or defocused cell), whose measured orientation means nothing. The bundle's own long axis
+(green ``orientation_deg``) adds a second, independent cue: a push or pull helix is
+coaxial with its body, so its axis points back along P, while a neighbour's bundle beside
+the body points anywhere (``bundle_axis_*``; it holds for a round merged body too).
 
 0. **Merged bundles split.** A bundle detection more than ``split_merged_ratio`` times
    its track's running median intensity is two bundles seen as one blob; it is replaced
