@@ -49,9 +49,14 @@ the body points anywhere (``bundle_axis_*``; it holds for a round merged body to
    leaves them unpaired). ``merged_body_ratio`` optionally unpairs bodies whose area is
    far above the recording's median (two touching cells seen as one blob). Both trade
    paired frames for own-bundle accuracy and are off by default.
-5. A paired bundle track missed by the detector for at most ``fill_gap_frames`` frames
+5. Gaps of at most ``body_gap_frames`` inside a body track (bridged by gap closing:
+   the body hidden under a neighbour, out of focus, missed) get rows with the body
+   position interpolated (``body_interpolated``, :func:`interpolate_body_gaps`), never
+   paired with a detection (the bundles beside a hidden body are as likely a
+   neighbour's); steps 6 and 7 may bridge their bundle.
+6. A paired bundle track missed by the detector for at most ``fill_gap_frames`` frames
    (and detected on both sides) is interpolated over the gap (``flag_interpolated``).
-6. Longer unpaired stretches of a cell, up to ``carry_gap_frames`` (a bundle merged with
+7. Longer unpaired stretches of a cell, up to ``carry_gap_frames`` (a bundle merged with
    a neighbour's, lost out of focus, taken by another body), are bridged in the body's
    frame: P on each side is turned with the body axis and blended, when the two sides
    agree within ``carry_agree_um`` (:func:`carry_bundle`; ``flag_interpolated``, no
@@ -100,6 +105,7 @@ PAIRED_COLUMNS = [
     "pair_ambiguous",
     "flag_interpolated",
     "flag_split",
+    "body_interpolated",
 ]
 
 PRIOR_BIN_UM = 0.1
@@ -457,6 +463,65 @@ def fill_bundle_gaps(paired: pd.DataFrame, green: pd.DataFrame, *, max_gap_frame
     return out.assign(flag_x_um=fx, flag_y_um=fy, flag_interpolated=interp, green_track_id=gid_out)
 
 
+def interpolate_body_gaps(
+    paired: pd.DataFrame, *, max_gap_frames: int
+) -> tuple[pd.DataFrame, np.ndarray]:
+    """Rows for the frames inside a body track's gaps of at most ``max_gap_frames``.
+
+    Gap closing joins a track across frames in which the body was not detected (hidden
+    under a neighbour's blob, out of focus, missed). Over a gap of up to 10 frames the
+    straight line between its two ends lies within 1 µm of the true body in 98-100 % of
+    the frames of the validation suite, so those frames get rows, ``body_interpolated``
+    True, unpaired (the bundles beside a hidden body are as likely a neighbour's):
+    :func:`fill_bundle_gaps` and :func:`carry_bundle` may bridge their bundle as for any
+    unpaired frame.
+
+    Parameters
+    ----------
+    paired : DataFrame
+        Rows sorted by ``cell_id, frame`` with the :data:`PAIRED_COLUMNS` but
+        ``body_interpolated``.
+
+    Returns
+    -------
+    paired : DataFrame
+        With the new rows, sorted again, and ``body_interpolated``.
+    new : (N,) bool ndarray
+        Which rows are new.
+    """
+    out = paired.assign(body_interpolated=False)
+    cell, frame = out["cell_id"].to_numpy(), out["frame"].to_numpy()
+    gap = frame[1:] - frame[:-1] - 1
+    i = np.flatnonzero((cell[1:] == cell[:-1]) & (gap >= 1) & (gap <= max_gap_frames))
+    if max_gap_frames <= 0 or not len(i):
+        return out, np.zeros(len(out), dtype=bool)
+    n = gap[i]
+    src = np.repeat(i, n)
+    step = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n) + 1
+    w = step / np.repeat(n + 1, n)
+    x, y = out["x_um"].to_numpy(float), out["y_um"].to_numpy(float)
+    new = pd.DataFrame(
+        {
+            "cell_id": cell[src],
+            "frame": frame[src] + step,
+            "x_um": x[src] + w * (x[src + 1] - x[src]),
+            "y_um": y[src] + w * (y[src + 1] - y[src]),
+            "green_track_id": pd.array([pd.NA] * len(src), dtype="Int64"),
+            "flag_x_um": np.nan,
+            "flag_y_um": np.nan,
+            "pair_ambiguous": False,
+            "flag_interpolated": False,
+            "body_interpolated": True,
+        }
+    )
+    extra = [c for c in out.columns if c not in new.columns]
+    for c in extra:  # e.g. the private columns of pair_tracks
+        new[c] = np.zeros(len(new), dtype=out[c].dtype) if out[c].dtype == bool else np.nan
+    both = pd.concat([out, new[out.columns]], ignore_index=True)
+    both = both.sort_values(["cell_id", "frame"], kind="stable").reset_index(drop=True)
+    return both, both["body_interpolated"].to_numpy(bool)
+
+
 def _rotate(px: np.ndarray, py: np.ndarray, deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     t = np.radians(deg)
     c, s = np.cos(t), np.sin(t)
@@ -543,6 +608,7 @@ def _empty_paired() -> pd.DataFrame:
             "pair_ambiguous": np.empty(0, dtype=bool),
             "flag_interpolated": np.empty(0, dtype=bool),
             "flag_split": np.empty(0, dtype=bool),
+            "body_interpolated": np.empty(0, dtype=bool),
         }
     )
 
@@ -680,6 +746,7 @@ def pair_tracks(
         }
     )
     out = out.sort_values(["cell_id", "frame"], kind="stable").reset_index(drop=True)
+    out, _ = interpolate_body_gaps(out, max_gap_frames=params.body_gap_frames)
     held = out.pop("_held").to_numpy()
     if params.fill_gap_frames > 0:
         out = fill_bundle_gaps(out, green, max_gap_frames=params.fill_gap_frames)
@@ -698,7 +765,7 @@ def pair_tracks(
             agree_um=params.carry_agree_um,
             held=held,
         )
-    out = parent_ids(out, first_half_id)
+    out = parent_ids(out, first_half_id)[PAIRED_COLUMNS]
     if return_info:
         return out, _info(
             prior, n, out["flag_x_um"].notna().to_numpy(), out["pair_ambiguous"].to_numpy()

@@ -426,10 +426,12 @@ class PairParams(_Params):
     axis_weight: float = 1.0
     axis_full_aspect: float = 1.6
     # the bundle's own long axis (green orientation_deg): a push/pull helix is coaxial with
-    # its body, so its axis points back along P. Angle spread, weight (0 disables) and the
-    # aspect from which a detection's axis is fully trusted (a helix 3.5 µm x ~1 µm blurred)
+    # its body, so its axis points back along P. Angle spread, weight (0 disables; below 1
+    # so that a misleading axis, of a merged blob or a partly detected bundle, costs at
+    # most log 0.2) and the aspect from which a detection's axis is fully trusted (a helix
+    # 3.5 µm x ~1 µm blurred)
     bundle_axis_sigma_deg: float = 15.0
-    bundle_axis_weight: float = 1.0
+    bundle_axis_weight: float = 0.8
     bundle_axis_full_aspect: float = 3.0
     min_log_ratio: float = 0.0  # a pair needs a log-likelihood ratio above this
     track_window_frames: int = 10  # ± frames of the track-consistency term
@@ -461,6 +463,11 @@ class PairParams(_Params):
     # longer than 15 frames, and the agreement test keeps out a mode change in between
     carry_gap_frames: int = 30
     carry_agree_um: float = 1.0
+    # a body track's gaps of at most this many frames (bridged by gap closing: the cell was
+    # hidden under a neighbour, out of focus or missed) get rows with the body position
+    # interpolated (body_interpolated): never paired with a detection there (the bundles
+    # beside a hidden body are as likely a neighbour's), open to the carry; 0 disables
+    body_gap_frames: int = 10
     # leave unpaired a body whose area exceeds this x the recording's median body area
     # (two touching or overlapping cells seen as one blob); 0 disables
     merged_body_ratio: float = 0.0
@@ -471,6 +478,7 @@ class PairParams(_Params):
         _check(self.fill_gap_frames >= 0, "fill_gap_frames", "must be >= 0 (0 disables)")
         _check(self.carry_gap_frames >= 0, "carry_gap_frames", "must be >= 0 (0 disables)")
         _check(self.carry_agree_um > 0, "carry_agree_um", "must be > 0 (µm)")
+        _check(self.body_gap_frames >= 0, "body_gap_frames", "must be >= 0 (0 disables)")
         _check(self.merged_body_ratio >= 0, "merged_body_ratio", "must be >= 0 (0 disables)")
         _check(
             self.split_merged_ratio == 0 or self.split_merged_ratio > 1,

@@ -154,8 +154,9 @@ def quality_check(
         For ``summary.json`` (``quality`` section): ``cell_frames``, ``cells``,
         ``paired_fraction``, ``p_len_quantiles_um``, ``fragments``,
         ``fragments_per_1000``, ``ambiguous_fraction``, ``interpolated_fraction``,
-        ``split_fraction`` (paired frames whose bundle is half of a split merged blob)
-        and the ``ranges`` checked.
+        ``split_fraction`` (paired frames whose bundle is half of a split merged blob),
+        ``body_interpolated_fraction`` (rows whose body position is interpolated over a
+        gap of its track; no range) and the ``ranges`` checked.
     warnings : list of str
         One line per figure outside its range (empty when all are within).
     """
@@ -184,6 +185,11 @@ def quality_check(
         else false
     )
     split = frames["flag_split"].fillna(False).astype(bool) if "flag_split" in frames else false
+    body_interp = (
+        frames["body_interpolated"].fillna(False).astype(bool)
+        if "body_interpolated" in frames
+        else false
+    )
     figures: dict[str, Any] = {
         "cell_frames": n,
         "cells": int(frames["cell_id"].nunique()) if n else 0,
@@ -194,6 +200,8 @@ def quality_check(
         "ambiguous_fraction": _share(amb, paired),
         "interpolated_fraction": _share(interp, paired),
         "split_fraction": _share(split, paired),
+        # rows of a body interpolated over a gap of its track (no detection there)
+        "body_interpolated_fraction": float(body_interp.mean()) if n else float("nan"),
         "ranges": {
             "min_paired_fraction": MIN_PAIRED_FRACTION,
             "max_median_p_um": MAX_MEDIAN_P_UM,

@@ -39,9 +39,11 @@ Each run is then labelled with the majority of its frames' labels other than ``u
 ``min_labelled_frames`` such frames: one paired frame at a run's edge is no evidence);
 ``mode_agreement`` is the fraction of its observed frames whose per-frame mode equals the run
 label. ``n_frames = end_frame - start_frame + 1`` (frames spanned, including short gaps;
-``n_observed`` counts the rows), ``duration_s = n_frames / fps``, ``speed_um_s`` is the mean
-per-frame speed. Runs with ``n_frames < min_run_frames`` are dropped and their frames get an
-empty ``run_id``. Run ids are 0..n-1 in order of ``cell_id, start_frame``.
+``n_observed`` counts the rows whose body was detected, not ``body_interpolated`` over a
+gap of its track; ``mode_agreement`` is over those), ``duration_s = n_frames / fps``,
+``speed_um_s`` is the mean per-frame speed. Runs with ``n_frames < min_run_frames`` are
+dropped and their frames get an empty ``run_id``. Run ids are 0..n-1 in order of
+``cell_id, start_frame``.
 """
 
 from __future__ import annotations
@@ -283,13 +285,20 @@ def _run_table(
     *,
     fps: float,
     min_known: int = 1,
+    observed: np.ndarray | None = None,
 ) -> pd.DataFrame:
     n_runs = int(run.max()) + 1
     counts = np.zeros((n_runs, len(MODES)), dtype=np.int64)
     np.add.at(counts, (run, codes), 1)
     known = counts[:, :_UNKNOWN]
     label = np.where(known.sum(axis=1) >= min_known, np.argmax(known, axis=1), _UNKNOWN)
-    n_obs = counts.sum(axis=1)
+    # rows whose body was interpolated over a gap vote like any (their bundle, if any, is
+    # carried as for a detected body) but are not observed frames
+    seen = counts
+    if observed is not None:
+        seen = np.zeros_like(counts)
+        np.add.at(seen, (run[observed], codes[observed]), 1)
+    n_obs = seen.sum(axis=1)
     good = np.isfinite(speed)
     sp_sum = np.bincount(run, weights=np.where(good, speed, 0.0), minlength=n_runs)
     sp_n = np.bincount(run, weights=good.astype(float), minlength=n_runs)
@@ -310,7 +319,7 @@ def _run_table(
             "n_frames": n_frames,
             "duration_s": n_frames / fps,
             "speed_um_s": speed_mean,
-            "mode_agreement": counts[np.arange(n_runs), label] / n_obs,
+            "mode_agreement": seen[np.arange(n_runs), label] / np.maximum(n_obs, 1),
             "n_observed": n_obs,
         }
     )
@@ -357,6 +366,9 @@ def split_runs(
     vx = f["vx_um_s"].to_numpy(float)
     vy = f["vy_um_s"].to_numpy(float)
     speed = f["speed_um_s"].to_numpy(float) if "speed_um_s" in f else np.hypot(vx, vy)
+    observed = None
+    if "body_interpolated" in f:
+        observed = ~f["body_interpolated"].fillna(False).to_numpy(bool)
 
     new_cell = np.r_[True, cell[1:] != cell[:-1]]
     gap = np.r_[False, np.diff(frame) - 1 > params.max_gap_frames]
@@ -378,7 +390,16 @@ def split_runs(
     if RUN_CUT_COLUMN in f:  # brief reversals (bacttrack.modes.brief_reversals)
         is_start |= f[RUN_CUT_COLUMN].fillna(False).to_numpy(bool)
     run = np.cumsum(is_start) - 1
-    runs = _run_table(run, cell, frame, codes, speed, fps=fps, min_known=params.min_labelled_frames)
+    runs = _run_table(
+        run,
+        cell,
+        frame,
+        codes,
+        speed,
+        fps=fps,
+        min_known=params.min_labelled_frames,
+        observed=observed,
+    )
 
     bridged = bridge_gaps(
         run,
@@ -393,7 +414,14 @@ def split_runs(
         is_start[bridged] = False
         run = np.cumsum(is_start) - 1
         runs = _run_table(
-            run, cell, frame, codes, speed, fps=fps, min_known=params.min_labelled_frames
+            run,
+            cell,
+            frame,
+            codes,
+            speed,
+            fps=fps,
+            min_known=params.min_labelled_frames,
+            observed=observed,
         )
     keep = (runs["n_frames"] >= params.min_run_frames).to_numpy()
     new_id = np.full(len(runs), -1, dtype=np.int64)

@@ -231,6 +231,38 @@ def test_bundle_axis_resolves_interleaved_neighbours_without_a_body_axis():
     assert own_fraction(pair_tracks(red, round_, params=PARAMS), truth) < 0.5
 
 
+def swimmer_with_body_gap(gap: tuple[int, int], *, seed: int = 4):
+    """A pusher (bundle 2.9 µm behind, detected throughout) whose body is missed in the
+    frames ``gap[0]..gap[1] - 1``; its true body positions."""
+    rng = np.random.default_rng(seed)
+    cells = [(0, 70, *cell_tracks((0.0, 0.0), (20.0, 0.0), (2.9, 0.0), 60, rng=rng))]
+    red, green = tables(cells)
+    true_x = pd.Series(red["x_um"].to_numpy(), index=red["frame"].to_numpy())
+    red = red[(red.frame < gap[0]) | (red.frame >= gap[1])].reset_index(drop=True)
+    return red, green, true_x
+
+
+def test_body_gap_rows_are_interpolated_and_bridged_by_the_carry_only():
+    red, green, true_x = swimmer_with_body_gap((30, 36))
+    out = pair_tracks(red, green, params=PARAMS)
+    assert list(out.columns) == PAIRED_COLUMNS
+    assert out.frame.tolist() == list(range(60))  # a row for every frame of the track
+    gap = out[out.frame.between(30, 35)]
+    assert gap.body_interpolated.all() and not out.body_interpolated.drop(gap.index).any()
+    # on the straight line between the gap's ends (noise 0.05 µm)
+    assert np.abs(gap.x_um.to_numpy() - true_x.loc[30:35].to_numpy()).max() < 0.2
+    # not paired with the detection beside the hidden body, but P carried over
+    assert gap.green_track_id.isna().all()
+    assert gap.flag_interpolated.all() and gap.flag_x_um.notna().all()
+    # a longer gap, or the option off, gets no rows
+    long_red, green, _ = swimmer_with_body_gap((30, 30 + PARAMS.body_gap_frames + 1))
+    assert len(pair_tracks(long_red, green, params=PARAMS)) == len(long_red)
+    off = PARAMS.replace(body_gap_frames=0)
+    assert len(pair_tracks(red, green, params=off)) == len(red)
+    with pytest.raises(ValueError, match="body_gap_frames"):
+        PairParams(body_gap_frames=-1)
+
+
 def test_bundle_axis_parameters_are_validated():
     for bad in ({"bundle_axis_sigma_deg": 0.0}, {"bundle_axis_weight": 1.5}):
         with pytest.raises(ValueError, match=next(iter(bad))):

@@ -124,3 +124,13 @@ def test_pairing_info_passed_through_and_empty_table():
     assert figs["unambiguous_pairs"] == 12
     figs, warns = quality_check(frames_table().iloc[:0])
     assert figs["cell_frames"] == 0 and len(warns) == 1
+
+
+def test_body_interpolated_share_of_all_rows():
+    f = frames_table()
+    assert quality_check(f, field_um=FIELD_UM)[0]["body_interpolated_fraction"] == 0.0
+    f["body_interpolated"] = False
+    f.loc[f.index[:80], "body_interpolated"] = True
+    figs, warns = quality_check(f, field_um=FIELD_UM)
+    assert figs["body_interpolated_fraction"] == pytest.approx(80 / len(f))
+    assert not any("interpolated" in w for w in warns)

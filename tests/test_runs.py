@@ -190,6 +190,21 @@ def test_bridge_keeps_cut_on_change(mode_b, v_b):
     assert starts(runs) == [0, 50]
 
 
+def test_interpolated_body_rows_are_not_observed_frames():
+    """Rows whose body was interpolated over a gap of its track (``body_interpolated``)
+    belong to the run but are not counted in ``n_observed`` nor in ``mode_agreement``."""
+    modes = ["push"] * 8 + ["unknown"] * 6 + ["push"] * 6
+    interp = [False] * 8 + [True] * 6 + [False] * 6
+    _, runs = split_runs(labelled(modes).assign(body_interpolated=interp), fps=FPS, params=PARAMS)
+    assert len(runs) == 1 and runs["mode"].iloc[0] == "push"
+    assert runs.n_frames.iloc[0] == 20 and runs.n_observed.iloc[0] == 14
+    assert runs.mode_agreement.iloc[0] == pytest.approx(1.0)
+    # the same rows as detections: observed, and not in agreement
+    _, runs = split_runs(labelled(modes), fps=FPS, params=PARAMS)
+    assert runs.n_observed.iloc[0] == 20
+    assert runs.mode_agreement.iloc[0] == pytest.approx(14 / 20)
+
+
 def test_run_label_needs_labelled_frames():
     k = PARAMS.min_labelled_frames
     modes = ["unknown"] * 20
