@@ -389,17 +389,21 @@ def split_runs(
     is_start[labels] = True
     if RUN_CUT_COLUMN in f:  # brief reversals (bacttrack.modes.brief_reversals)
         is_start |= f[RUN_CUT_COLUMN].fillna(False).to_numpy(bool)
+
+    def table(run: np.ndarray) -> pd.DataFrame:
+        return _run_table(
+            run,
+            cell,
+            frame,
+            codes,
+            speed,
+            fps=fps,
+            min_known=params.min_labelled_frames,
+            observed=observed,
+        )
+
     run = np.cumsum(is_start) - 1
-    runs = _run_table(
-        run,
-        cell,
-        frame,
-        codes,
-        speed,
-        fps=fps,
-        min_known=params.min_labelled_frames,
-        observed=observed,
-    )
+    runs = table(run)
 
     bridged = bridge_gaps(
         run,
@@ -413,16 +417,7 @@ def split_runs(
     if len(bridged):
         is_start[bridged] = False
         run = np.cumsum(is_start) - 1
-        runs = _run_table(
-            run,
-            cell,
-            frame,
-            codes,
-            speed,
-            fps=fps,
-            min_known=params.min_labelled_frames,
-            observed=observed,
-        )
+        runs = table(run)
     keep = (runs["n_frames"] >= params.min_run_frames).to_numpy()
     new_id = np.full(len(runs), -1, dtype=np.int64)
     new_id[keep] = np.arange(int(keep.sum()))

@@ -192,15 +192,19 @@ def test_crowd_accuracy():
     assert own_fraction(out, truth) >= 0.99
 
 
-def test_body_axis_resolves_interleaved_neighbours():
+def interleaved_neighbours(rng):
     """A pusher and a puller side by side, each one's bundle nearer the other's body."""
-    rng = np.random.default_rng(9)
     cells = [
         (0, 10, *cell_tracks((0.0, 0.0), (20.0, 0.0), (2.4, 0.0), 100, rng=rng)),
         (1, 11, *cell_tracks((-1.2, 1.3), (20.0, 0.0), (-2.4, 0.0), 100, rng=rng)),
     ]
-    truth = {0: 10, 1: 11}
-    red, green = tables(cells)
+    return (*tables(cells), {0: 10, 1: 11})
+
+
+def test_body_axis_resolves_interleaved_neighbours():
+    """A pusher and a puller side by side, each one's bundle nearer the other's body."""
+    rng = np.random.default_rng(9)
+    red, green, truth = interleaved_neighbours(rng)
     plain = pair_tracks(red, green, params=PARAMS)
     assert own_fraction(plain, truth) < 0.5  # the trap without body orientation
     red["orientation_deg"] = rng.normal(0.0, 5.0, len(red))  # rods along x
@@ -213,12 +217,7 @@ def test_bundle_axis_resolves_interleaved_neighbours_without_a_body_axis():
     """The same trap with round bodies (no usable body axis, e.g. two touching cells):
     each bundle's own long axis, coaxial with its body, points back at its cell."""
     rng = np.random.default_rng(9)
-    cells = [
-        (0, 10, *cell_tracks((0.0, 0.0), (20.0, 0.0), (2.4, 0.0), 100, rng=rng)),
-        (1, 11, *cell_tracks((-1.2, 1.3), (20.0, 0.0), (-2.4, 0.0), 100, rng=rng)),
-    ]
-    truth = {0: 10, 1: 11}
-    red, green = tables(cells)
+    red, green, truth = interleaved_neighbours(rng)
     assert own_fraction(pair_tracks(red, green, params=PARAMS), truth) < 0.5
     green = green.assign(
         orientation_deg=rng.normal(0.0, 5.0, len(green)), major_um=3.5, minor_um=1.0
