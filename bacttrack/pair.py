@@ -34,14 +34,18 @@ the body points anywhere (``bundle_axis_*``; it holds for a round merged body to
 2. **Per frame, one-to-one**: each frame is solved as an assignment
    (:func:`scipy.optimize.linear_sum_assignment`) maximising the summed ``ll`` over
    pairs with ``ll > min_log_ratio``; a body whose best option is worse stays unpaired.
-3. **Smoothing over the cell's track**: a second assignment adds a track term from the
+3. **The cell's own |P|**: a second assignment adds, per body track with enough
+   attached pairs in the first, the log ratio of the cell's own |P| density (median and
+   spread of its pairs; a cell's bundle length is its own) to the recording's prior,
+   mixed by ``cell_p_weight`` (:func:`cell_p_term`).
+4. **Smoothing over the cell's track**: a second assignment adds a track term from the
    first: over ±``track_window_frames`` frames, the share of the bundle track's
    assignments that went to this body and the share of this body's assignments that went
    to that bundle track (``track_weight`` x log of each). A neighbour's bundle that
    passes close is not taken (it belongs to the neighbour on both sides of the crossing),
    and a bundle track broken by the detector keeps its cell: pairs are made per frame,
    so the next fragment takes over as soon as it appears.
-4. Pairs of a (body track, bundle track) shorter than ``min_cooccurrence_frames`` are
+5. Pairs of a (body track, bundle track) shorter than ``min_cooccurrence_frames`` are
    dropped (brief blips); merged blobs of two bundles (``merged_intensity_ratio``) are
    left unpaired. Rows whose best alternative (another bundle for the body, another body
    for the bundle) scores within ``ambiguity_margin`` of the chosen pair are flagged
@@ -49,14 +53,14 @@ the body points anywhere (``bundle_axis_*``; it holds for a round merged body to
    leaves them unpaired). ``merged_body_ratio`` optionally unpairs bodies whose area is
    far above the recording's median (two touching cells seen as one blob). Both trade
    paired frames for own-bundle accuracy and are off by default.
-5. Gaps of at most ``body_gap_frames`` inside a body track (bridged by gap closing:
+6. Gaps of at most ``body_gap_frames`` inside a body track (bridged by gap closing:
    the body hidden under a neighbour, out of focus, missed) get rows with the body
    position interpolated (``body_interpolated``, :func:`interpolate_body_gaps`), never
    paired with a detection (the bundles beside a hidden body are as likely a
-   neighbour's); steps 6 and 7 may bridge their bundle.
-6. A paired bundle track missed by the detector for at most ``fill_gap_frames`` frames
+   neighbour's); steps 7 and 8 may bridge their bundle.
+7. A paired bundle track missed by the detector for at most ``fill_gap_frames`` frames
    (and detected on both sides) is interpolated over the gap (``flag_interpolated``).
-7. Longer unpaired stretches of a cell, up to ``carry_gap_frames`` (a bundle merged with
+8. Longer unpaired stretches of a cell, up to ``carry_gap_frames`` (a bundle merged with
    a neighbour's, lost out of focus, taken by another body), are bridged in the body's
    frame: P on each side is turned with the body axis and blended, when the two sides
    agree within ``carry_agree_um`` (:func:`carry_bundle`; ``flag_interpolated``, no
@@ -372,6 +376,50 @@ def assign(cand: _Candidates, ll: np.ndarray, *, min_log_ratio: float) -> np.nda
     return keep
 
 
+def cell_p_term(
+    cand: _Candidates,
+    chosen: np.ndarray,
+    red_ids: np.ndarray,
+    prior: LengthPrior,
+    params: PairParams,
+) -> np.ndarray:
+    """Log-likelihood ratio of |P| under the cell's own |P| against the recording's prior.
+
+    A cell's bundle length is its own: its attached |P| (push, pull) keeps near one value,
+    while the recording's prior spans every cell's (2.5-5 µm bundles). Per body track with
+    at least ``cell_p_min_pairs`` chosen attached pairs (|P| above the body half-length),
+    the median and robust spread (at least the bundle centre's spread,
+    ``AXIS_SIGMA_UM``) of their |P| give a normal density, mixed into the prior with
+    weight ``cell_p_weight``. Wrapped candidates (|P| up to the half-length) are left to
+    the prior, so a cell that wraps keeps its wrapped pairs.
+    """
+    lo = params.body_length_um / 2.0
+    r_all = red_ids[cand.ri]
+    att = chosen & (cand.d > lo)
+    df = pd.DataFrame({"r": r_all[att], "d": cand.d[att]})
+    if not len(df):
+        return np.zeros(len(cand.d))
+    g = df.groupby("r")["d"]
+    med = g.transform("median")
+    stats = pd.DataFrame(
+        {
+            "m": g.median(),
+            "s": (df["d"] - med).abs().groupby(df["r"]).median() * 1.4826,
+            "n": g.size(),
+        }
+    )
+    stats = stats[stats["n"] >= params.cell_p_min_pairs]
+    m = stats["m"].reindex(r_all).to_numpy()
+    sd = np.maximum(stats["s"].reindex(r_all).to_numpy(), AXIS_SIGMA_UM)
+    use = np.isfinite(m) & (cand.d > lo)
+    pr = np.exp(prior.logpdf(cand.d))
+    with np.errstate(invalid="ignore"):
+        own = np.exp(-0.5 * ((cand.d - m) / sd) ** 2) / (sd * np.sqrt(2.0 * np.pi))
+    w = params.cell_p_weight
+    term = np.log(w * np.where(use, own, 0.0) + (1.0 - w) * pr) - np.log(pr)
+    return np.where(use, term, 0.0)
+
+
 def _window_counts(keys: np.ndarray, frames: np.ndarray, qkeys, qframes, w: int) -> np.ndarray:
     """Per query, events with the same key within ±w frames, the query's own frame excluded."""
     if len(keys) == 0:
@@ -684,6 +732,9 @@ def pair_tracks(
         ll = cand.geo + prior.logpdf(cand.d)
         chosen = assign(cand, ll, min_log_ratio=params.min_log_ratio)
         rid, gid = red["track_id"].to_numpy(), green["track_id"].to_numpy()
+        if params.cell_p_weight > 0:
+            ll = ll + cell_p_term(cand, chosen, rid, prior, params)
+            chosen = assign(cand, ll, min_log_ratio=params.min_log_ratio)
         if params.track_weight > 0:
             for _ in range(params.track_passes):
                 ll_t = ll + params.track_weight * track_term(

@@ -434,6 +434,11 @@ class PairParams(_Params):
     bundle_axis_weight: float = 0.8
     bundle_axis_full_aspect: float = 3.0
     min_log_ratio: float = 0.0  # a pair needs a log-likelihood ratio above this
+    # each cell's own |P| (its bundle length is its own): weight of the normal density of
+    # its first-pass attached pairs' |P| mixed into the recording's prior (0 disables),
+    # and the pairs a body track needs for it
+    cell_p_weight: float = 0.5
+    cell_p_min_pairs: int = 5
     track_window_frames: int = 10  # ± frames of the track-consistency term
     track_weight: float = 1.0  # 0 disables the smoothing over the cell's track
     track_passes: int = 2
@@ -515,6 +520,12 @@ class PairParams(_Params):
             "bundle_axis_full_aspect",
             "must be > 1 (major / minor axis of a bundle detection)",
         )
+        _check(
+            0 <= self.cell_p_weight < 1,
+            "cell_p_weight",
+            "must be in [0, 1) (0 disables the cell's own |P|; below 1 keeps the prior)",
+        )
+        _check(self.cell_p_min_pairs >= 1, "cell_p_min_pairs", "must be >= 1")
         _check(self.track_window_frames >= 1, "track_window_frames", "must be >= 1")
         _check(self.track_weight >= 0, "track_weight", "must be >= 0 (0 disables)")
         _check(self.track_passes >= 1, "track_passes", "must be >= 1")

@@ -696,3 +696,41 @@ def test_a_round_body_does_not_veto_its_bundle_by_its_axis():
     assert (gid[out.cell_id == 0] == -1).mean() > 0.95
     with pytest.raises(ValueError, match="axis_full_aspect"):
         PairParams(axis_full_aspect=0.5)
+
+
+def test_cell_p_term_favours_the_cells_own_p_length():
+    """A cell whose chosen pairs sit at |P| = 2.4 µm: candidates near 2.4 gain, one at
+    4.4 (another cell's long bundle) loses, wrapped distances and cells with too few
+    pairs are left to the recording's prior."""
+    from bacttrack.pair import _Candidates, cell_p_term, default_prior
+
+    rng = np.random.default_rng(2)
+    n = 30
+    d_own = 2.4 + rng.normal(0, 0.05, n)
+    d = np.r_[d_own, 2.5, 4.4, 0.5, 4.4, 2.4]
+    ri = np.r_[np.zeros(n + 4, int), 1]  # the last candidate: a body with one pair
+    chosen = np.r_[np.ones(n, bool), False, False, False, False, True]
+    cand = _Candidates(
+        ri=ri,
+        gj=np.arange(len(d)),
+        d=d,
+        geo=np.zeros(len(d)),
+        frame=np.arange(len(d)),
+        unambiguous=np.zeros(len(d), bool),
+    )
+    term = cell_p_term(cand, chosen, np.array([7, 8]), default_prior(PARAMS), PARAMS)
+    near, far, wrapped, far2, few = term[n : n + 5]
+    assert near > 0.5 and far < -0.5 and far2 == far
+    assert wrapped == 0.0 and few == 0.0
+    assert np.all(
+        cell_p_term(
+            cand,
+            chosen,
+            np.array([7, 8]),
+            default_prior(PARAMS),
+            PARAMS.replace(cell_p_min_pairs=50),
+        )
+        == 0.0
+    )
+    with pytest.raises(ValueError, match="cell_p_weight"):
+        PairParams(cell_p_weight=1.0)
