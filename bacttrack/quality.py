@@ -45,7 +45,10 @@ bundles 0.2-7.4 % of the paired frames (crowded, seed 0: 7.4 % and 5.3 %) ->
 merged bundle split as they lie; seeds 0-2): split bundles 0.2-8.1 % of the paired frames
 in the strict conditions but touching cells, 9.3-19.6 % with touching cells (4 pairs per
 512², side by side all the time), where the paired bundle still lies 0.05 µm (median) from
-the true one and 95-97 % are the cell's own -> ``MAX_SPLIT_FRACTION`` = 0.22.
+the true one and 95-97 % are the cell's own -> ``MAX_SPLIT_FRACTION`` = 0.22. And for
+0.2.0.dev10 (body rows interpolated over gaps of <= 10 frames, ``pair.body_gap_frames``;
+seeds 0-2): 0.3-2.6 % of the rows in the strict conditions but touching cells, 3.3-5.3 %
+with touching cells, 2.4-3.5 % crowded -> ``MAX_BODY_INTERPOLATED_FRACTION`` = 0.08.
 """
 
 from __future__ import annotations
@@ -66,6 +69,7 @@ MAX_FRAGMENTS_PER_1000 = 20.0
 MAX_AMBIGUOUS_FRACTION = 0.08
 MAX_INTERPOLATED_FRACTION = 0.12
 MAX_SPLIT_FRACTION = 0.22
+MAX_BODY_INTERPOLATED_FRACTION = 0.08
 # an end this close to the field's edge is a cell leaving the field, not a lost track
 BORDER_UM = 2.0
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -156,7 +160,7 @@ def quality_check(
         ``fragments_per_1000``, ``ambiguous_fraction``, ``interpolated_fraction``,
         ``split_fraction`` (paired frames whose bundle is half of a split merged blob),
         ``body_interpolated_fraction`` (rows whose body position is interpolated over a
-        gap of its track; no range) and the ``ranges`` checked.
+        gap of its track) and the ``ranges`` checked.
     warnings : list of str
         One line per figure outside its range (empty when all are within).
     """
@@ -210,6 +214,7 @@ def quality_check(
             "max_ambiguous_fraction": MAX_AMBIGUOUS_FRACTION,
             "max_interpolated_fraction": MAX_INTERPOLATED_FRACTION,
             "max_split_fraction": MAX_SPLIT_FRACTION,
+            "max_body_interpolated_fraction": MAX_BODY_INTERPOLATED_FRACTION,
         },
     }
     if pairing:
@@ -268,5 +273,12 @@ def _warnings(f: dict[str, Any]) -> list[str]:
             f"as two merged bundles (validated <= {MAX_SPLIT_FRACTION:.0%}): bundles touch "
             "often (a crowded field) or their brightness jumps (focus); P of those frames is "
             "less certain ([pair] split_merged_ratio)"
+        )
+    bi = f.get("body_interpolated_fraction", float("nan"))
+    if np.isfinite(bi) and bi > MAX_BODY_INTERPOLATED_FRACTION:
+        out.append(
+            f"quality: {bi:.0%} of body positions are interpolated over gaps of their tracks "
+            f"(validated <= {MAX_BODY_INTERPOLATED_FRACTION:.0%}): bodies are often lost "
+            "(dim or defocused red channel, touching cells); check the red detection"
         )
     return out

@@ -133,4 +133,6 @@ def test_body_interpolated_share_of_all_rows():
     f.loc[f.index[:80], "body_interpolated"] = True
     figs, warns = quality_check(f, field_um=FIELD_UM)
     assert figs["body_interpolated_fraction"] == pytest.approx(80 / len(f))
-    assert not any("interpolated" in w for w in warns)
+    assert not any("body positions" in w for w in warns)
+    f.loc[f.index[: int(0.1 * len(f))], "body_interpolated"] = True  # 10 %: above 8 %
+    assert any("body positions" in w for w in quality_check(f, field_um=FIELD_UM)[1])

@@ -183,6 +183,7 @@ def score(name: str, seed: int, data: dict, params: PipelineParams, baseline: bo
         "q_amb": qf["ambiguous_fraction"],
         "q_interp": qf["interpolated_fraction"],
         "q_split": qf["split_fraction"],
+        "q_body_interp": qf.get("body_interpolated_fraction", float("nan")),
         "q_warn": len(warns),
         "unamb_p50": info.get("p_len_quantiles_um", {}).get("q50", np.nan),
         "analysis_s": wall,
