@@ -24,7 +24,7 @@ Chosen from the validation suite's 16 conditions (:mod:`bacttrack.synth.conditio
 - ambiguous pairings: 0-2 % of the paired frames (strict), 6-6.5 % crowded ->
   ``MAX_AMBIGUOUS_FRACTION`` = 0.08;
 - interpolated bundles (dropouts bridged, and unpaired stretches carried in the body's
-  frame, :func:`bacttrack.pair.carry_bundle`; suite at 512² px x 200 frames, seed 0):
+  frame, :func:`bacttrack.pair_bridge.carry_bundle`; suite at 512² px x 200 frames, seed 0):
   1-4 % in the sparse-to-ordinary strict conditions, 5 % with touching cells, 7 % at 60
   and 11 % at 120 cells per 512² -> ``MAX_INTERPOLATED_FRACTION`` = 0.12.
 
