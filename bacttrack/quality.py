@@ -179,21 +179,14 @@ def quality_check(
         else {}
     )
     ends = fragment_ends(frames, field_um=field_um, last_frame=last_frame)
-    false = pd.Series(False, index=frames.index)
-    amb = (
-        frames["pair_ambiguous"].fillna(False).astype(bool) if "pair_ambiguous" in frames else false
-    )
-    interp = (
-        frames["flag_interpolated"].fillna(False).astype(bool)
-        if "flag_interpolated" in frames
-        else false
-    )
-    split = frames["flag_split"].fillna(False).astype(bool) if "flag_split" in frames else false
-    body_interp = (
-        frames["body_interpolated"].fillna(False).astype(bool)
-        if "body_interpolated" in frames
-        else false
-    )
+
+    def flag(col: str) -> pd.Series:  # a boolean column, all False when absent
+        if col not in frames:
+            return pd.Series(False, index=frames.index)
+        return frames[col].fillna(False).astype(bool)
+
+    amb, interp = flag("pair_ambiguous"), flag("flag_interpolated")
+    split, body_interp = flag("flag_split"), flag("body_interpolated")
     figures: dict[str, Any] = {
         "cell_frames": n,
         "cells": int(frames["cell_id"].nunique()) if n else 0,
