@@ -199,6 +199,7 @@ def drift(stack, red, green, params, config_file, out_path, quiet):
     """Flow drift from a recording of non-motile cells (red channel) -> drift.json."""
     from ._io import claimed_files, sha256_file
     from .drift import write_drift_json
+    from .frame_rate import for_frame_rate
     from .pipeline import drift_from_calibration
 
     report = progress_reporter(quiet)
@@ -210,7 +211,7 @@ def drift(stack, red, green, params, config_file, out_path, quiet):
             out_path,
             source=str(Path(path).resolve()),
             sha256=sha256_file(path),
-            params=params.drift,
+            params=for_frame_rate(params, rec.fps)[0].drift,
             extra={
                 "pixel_size_um": rec.pixel_size_um,
                 "fps": rec.fps,
@@ -236,12 +237,14 @@ def _channel_tables(stack, red, green, params, config_file, out_dir, quiet, *, l
     """`detect` (link=False) and `track` (link=True): per-channel tables + summary.json."""
     from ._io import output_dir, write_csv, write_json
     from ._schema import TRACK_COLUMNS
+    from .frame_rate import for_frame_rate
     from .pipeline import _order, track_channels
 
     report = progress_reporter(quiet)
     command = "track" if link else "detect"
     with output_dir(out_dir, inputs=[stack, red, green, config_file], command=command) as tmp:
         rec = open_recording(stack, red, green, params)
+        params, _ = for_frame_rate(params, rec.fps)
         dets, trks, timings, bleed = track_channels(rec, params, progress=report, link=link)
         tables = (
             {f"tracks_{c}": _order(t, TRACK_COLUMNS, None) for c, t in trks.items()}

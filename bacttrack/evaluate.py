@@ -588,7 +588,8 @@ def score_recording(rec, *, params=None, workdir=None) -> tuple[dict[str, float]
     """Write a synthetic recording to a TIFF, run the pipeline on it, score it.
 
     The flow drift given to the pipeline is the scene's own (as a calibration would
-    measure it). Returns ``(scores, analysis)``; ``scores`` also holds the stage times.
+    measure it). Runs are scored from 0.1 s on (10 frames at 100 frames/s, 20 at 200).
+    Returns ``(scores, analysis)``; ``scores`` also holds the stage times.
     """
     import tempfile
     import time
@@ -610,7 +611,9 @@ def score_recording(rec, *, params=None, workdir=None) -> tuple[dict[str, float]
         t2 = time.perf_counter()
     ny, nx = rec.shape
     field = ((ny - 1) * rec.pixel_size_um, (nx - 1) * rec.pixel_size_um)
-    scores = score_analysis(result, rec.frames, field_um=field)
+    # runs of >= 10 frames at the paper's 100 frames/s: 0.1 s at any rate
+    min_run = max(2, int(round(10 * rec.fps / 100.0)))
+    scores = score_analysis(result, rec.frames, field_um=field, min_run_frames=min_run)
     scores["write_s"], scores["pipeline_s"] = t1 - t0, t2 - t1
     return scores, result
 

@@ -201,6 +201,10 @@ class StackParams(_Params):
     # through the red filter), taken out before bodies are detected; None: measured per
     # recording and taken out when clearly present (bacttrack.detect.unmix); 0: off
     green_bleed_through: float | None = None
+    # frame-counted durations (gap closing, the carry, the velocity and turn windows ...)
+    # left at their defaults, which are the paper's 100 frames/s, are scaled to the
+    # recording's frame rate (bacttrack.frame_rate); false takes every count as frames
+    scale_frame_defaults: bool = True
 
     def validate(self) -> None:
         if self.green_bleed_through is not None:

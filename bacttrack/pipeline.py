@@ -26,6 +26,7 @@ from ._io import output_dir, write_csv, write_json
 from ._schema import FRAME_COLUMNS, MODES, RUN_COLUMNS, TRACK_COLUMNS
 from ._slot import HERE, WorkerSlot, _closing, start_worker  # noqa: F401 (re-exported)
 from .errors import InputError, warn
+from .frame_rate import for_frame_rate
 from .params import PipelineParams, StackParams
 from .provenance import hash_inputs, provenance
 
@@ -70,6 +71,8 @@ class Analysis:
     skipped: list[str]
     pairing: dict[str, Any] = field(default_factory=dict)  # |P| prior and pair counts
     quality: dict[str, Any] = field(default_factory=dict)  # self-check, with "warnings"
+    # frame-counted defaults scaled to the recording's frame rate: {"sec.key": [from, to]}
+    frame_rate_scaled: dict[str, list[int]] = field(default_factory=dict)
 
 
 def prefetch_imports(modules: tuple[str, ...] = ("trackpy",)) -> threading.Thread:
@@ -286,6 +289,7 @@ def drift_from_calibration(
     from .drift import measure_drift
 
     rec = open_input(path, params=params.stack)
+    params, _ = for_frame_rate(params, rec.fps)
     progress(f"measuring drift on {path}")
     _, trk, _ = detect_and_link(
         rec.red,
@@ -392,6 +396,7 @@ def analyse(
             "flow direction is taken as +y"
         )
     fps = recording.fps
+    params, scaled = for_frame_rate(params, fps)  # a no-op where run_pipeline did it
     predictive = predictive_drift(drift, params)
     _, trks, t_track, bleed = track_channels(
         recording,
@@ -458,6 +463,7 @@ def analyse(
         skipped=skipped,
         pairing=pairing,
         quality=quality,
+        frame_rate_scaled=scaled,
     )
 
 
@@ -722,6 +728,13 @@ def run_recording(
             desc = None
         else:
             desc = str(drift_source) if drift_source is not None else "given"
+        # after the drift: a calibration recording has its own frame rate
+        params, scaled = for_frame_rate(params, recording.fps)
+        if scaled:
+            progress(
+                f"frame-counted defaults scaled to {recording.fps:g} frames/s: "
+                + ", ".join(f"{k} {a} -> {b}" for k, (a, b) in scaled.items())
+            )
         stack_params = params.stack
         if getattr(recording, "split_shift_px", None) is not None:  # measured once, here
             stack_params = stack_params.replace(split_shift_px=tuple(recording.split_shift_px))
@@ -754,6 +767,7 @@ def run_recording(
             "counts": counts(result),
             "pairing": result.pairing,
             "quality": result.quality,
+            "frame_rate_scaled": scaled,
             "wall_time_s": {**timer.seconds, **result.timings},
         }
         progress(f"writing outputs to {out_dir}")

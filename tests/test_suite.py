@@ -34,6 +34,10 @@ def test_conditions_span_the_paper_range():
     assert any(s.touching_pairs for s in specs.values())
     assert any(s.turning_fraction for s in specs.values())
     assert any(s.hot_pixels >= 100 and s.illumination_gradient >= 0.4 for s in specs.values())
+    # frame rates around the paper's 100 frames/s, every scene 2 s long
+    assert {s.fps for s in specs.values()} >= {50.0, 100.0, 200.0}
+    assert {round(s.n_frames / s.fps, 6) for s in specs.values()} == {2.0}
+    assert condition_spec("fps_200", quick=True).n_frames == 120
 
 
 def test_target_classes_follow_the_issue():

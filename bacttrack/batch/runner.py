@@ -133,6 +133,7 @@ def measure_calibration(calibration: Path, out_json: Path, *, params: PipelinePa
     """
     from .._io import sha256_file
     from ..drift import write_drift_json
+    from ..frame_rate import for_frame_rate
     from ..pipeline import drift_from_calibration
 
     drift, rec = drift_from_calibration(calibration, params)
@@ -143,7 +144,7 @@ def measure_calibration(calibration: Path, out_json: Path, *, params: PipelinePa
         out_json,
         source=str(calibration),
         sha256=sha256_file(calibration),
-        params=params.drift,
+        params=for_frame_rate(params, rec.fps)[0].drift,
         extra={
             "pixel_size_um": rec.pixel_size_um,
             "fps": rec.fps,

@@ -3,7 +3,8 @@
 Each condition is a :class:`~bacttrack.synth.SceneSpec` recipe that moves one property of
 the scene into the range the paper's recordings span (bundle length 2.5–5 µm, defocus up to
 ±0.6 µm, peak SNR down to 1.5, 10–150 cells per 512² field, flows up to 100 µm/s, 30 %
-bleaching, crossing, touching and turning cells, hot pixels and uneven illumination), on top
+bleaching, crossing, touching and turning cells, hot pixels and uneven illumination, and
+frame rates of 50 and 200 frames/s over the same 2 s), on top
 of a common base: the paper's cell (2.2 × 0.9 µm body; bundle 3.0–4.0 µm long attached at the
 pole, so its centre lies about 2.9 µm from the body centre) at the real recording's
 brightness (peak SNR about 5 red, 4.5 green) and 20 cells per 512² field.
@@ -24,7 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..errors import ParameterError
-from ..params import DEFAULT_PIXEL_SIZE_UM
+from ..params import DEFAULT_FPS, DEFAULT_PIXEL_SIZE_UM
 from .scene import SceneSpec
 
 __all__ = ["CONDITIONS", "TARGETS", "Condition", "condition_names", "condition_spec"]
@@ -123,6 +124,16 @@ CONDITIONS: dict[str, Condition] = {
             scene={"turning_fraction": 0.5, "turn_rate_deg_s": (60.0, 180.0)},
         ),
         Condition(
+            "fps_50",
+            "the baseline recorded at 50 frames/s (the same 2 s: half the frames)",
+            scene={"fps": 50.0},
+        ),
+        Condition(
+            "fps_200",
+            "the baseline recorded at 200 frames/s (the same 2 s: twice the frames)",
+            scene={"fps": 200.0},
+        ),
+        Condition(
             "hot_pixels_uneven",
             "200 hot pixels per 512² channel and 50 % uneven illumination",
             scene={"hot_pixels": 200, "illumination_gradient": 0.5},
@@ -152,6 +163,9 @@ def condition_spec(name: str, *, quick: bool = False, **overrides: Any) -> Scene
         )
     cond = CONDITIONS[name]
     size = dict(QUICK_SIZE if quick else FULL_SIZE)
+    # the sizes are at the paper's 100 frames/s: another rate keeps the duration
+    fps = overrides.get("fps", cond.scene.get("fps", DEFAULT_FPS))
+    size["n_frames"] = max(int(round(size["n_frames"] * fps / DEFAULT_FPS)), 2)
     size.update({k: overrides.pop(k) for k in ("shape", "n_frames") if k in overrides})
     spec = SceneSpec.from_kwargs(None, **size)
     area_ratio = (spec.shape[0] * spec.shape[1] * spec.pixel_size_um**2) / _FIELD_512_UM2
