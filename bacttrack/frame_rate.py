@@ -31,7 +31,7 @@ from typing import Any
 
 from .params import DEFAULT_FPS, PipelineParams
 
-__all__ = ["DURATION_FIELDS", "for_frame_rate"]
+__all__ = ["DURATION_FIELDS", "describe_scaled", "for_frame_rate"]
 
 #: section -> {field: smallest value it is scaled to}
 DURATION_FIELDS: dict[str, dict[str, int]] = {
@@ -129,4 +129,16 @@ def for_frame_rate(
             **{s: getattr(params, s).replace(**kw) for s, kw in changes.items()},
         ),
         scaled,
+    )
+
+
+def describe_scaled(scaled: dict[str, list[int]], fps: float) -> str:
+    """One progress line for what :func:`for_frame_rate` scaled."""
+    shown = [k for k in ("modes.velocity_window_frames", "link.gap_close_frames") if k in scaled]
+    more = len(scaled) - len(shown)
+    return (
+        f"frame-counted durations scaled to {fps:g} frames/s: "
+        + ", ".join(f"{k} {scaled[k][0]} -> {scaled[k][1]}" for k in shown)
+        + (f" and {more} more" if more else "")
+        + " (summary.json frame_rate_scaled)"
     )

@@ -26,7 +26,7 @@ from ._io import output_dir, write_csv, write_json
 from ._schema import FRAME_COLUMNS, MODES, RUN_COLUMNS, TRACK_COLUMNS
 from ._slot import HERE, WorkerSlot, _closing, start_worker  # noqa: F401 (re-exported)
 from .errors import InputError, warn
-from .frame_rate import for_frame_rate
+from .frame_rate import describe_scaled, for_frame_rate
 from .params import PipelineParams, StackParams
 from .provenance import hash_inputs, provenance
 
@@ -731,10 +731,7 @@ def run_recording(
         # after the drift: a calibration recording has its own frame rate
         params, scaled = for_frame_rate(params, recording.fps)
         if scaled:
-            progress(
-                f"frame-counted defaults scaled to {recording.fps:g} frames/s: "
-                + ", ".join(f"{k} {a} -> {b}" for k, (a, b) in scaled.items())
-            )
+            progress(describe_scaled(scaled, recording.fps))
         stack_params = params.stack
         if getattr(recording, "split_shift_px", None) is not None:  # measured once, here
             stack_params = stack_params.replace(split_shift_px=tuple(recording.split_shift_px))

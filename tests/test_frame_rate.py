@@ -117,7 +117,9 @@ def test_a_run_records_what_it_scaled(tmp_path):
     rec = draw_recording(shape=(128, 128), n_frames=40, n_cells=3, fps=50.0, seed=2)
     paths = write_recording(rec, tmp_path / "s50")
     out = tmp_path / "out"
-    run_recording(paths["tif"], out, plots="none", report=False)
+    said = []
+    run_recording(paths["tif"], out, plots="none", report=False, progress=said.append)
+    assert any("scaled to 50 frames/s" in line for line in said)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frame_rate_scaled"]["modes.velocity_window_frames"] == [5, 3]
     assert summary["parameters"]["modes"]["velocity_window_frames"] == 3
