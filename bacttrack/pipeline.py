@@ -13,7 +13,7 @@ import os
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -197,24 +197,11 @@ def track_channels(
     Returns ``(detections, tracks, timings, bleed)``: the first three keyed by ``"red"`` /
     ``"green"``, ``bleed`` the bleed-through measure (empty for one channel).
     """
-    red, bleed, t_bleed = recording.red, {}, {}
-    if recording.green is not None:
-        from .detect.unmix import bleed_correction
+    # imported before any thread starts: two threads importing one package race
+    from .detect import detect_channel  # noqa: F401
+    from .detect.unmix import bleed_correction
 
-        t0 = time.perf_counter()
-        red, bleed = bleed_correction(
-            recording.red,
-            recording.green,
-            fraction=params.stack.green_bleed_through,
-            pixel_size_um=recording.pixel_size_um,
-        )
-        t_bleed["bleed_through"] = time.perf_counter() - t0
-        if bleed.get("applied"):
-            progress(
-                f"green light in the red channel: {100 * bleed['applied']:.1f} % of the "
-                f"green signal taken out before bodies are detected ({bleed['source']})"
-            )
-    jobs = {"red": (red, params.detect_red)}
+    jobs = {"red": (recording.red, params.detect_red)}
     if recording.green is not None:
         jobs["green"] = (recording.green, params.detect_green)
     kw = dict(
@@ -242,18 +229,34 @@ def track_channels(
             remote = jobs.pop("green")
     if worker is not None:
         kw["after_detect"] = worker.start_late
+    bleed: dict[str, Any] = {}
+    t_bleed: dict[str, float] = {}
     with ThreadPoolExecutor(max_workers=min(len(jobs), cores)) as pool:
-        futures = {
-            ch: pool.submit(
-                detect_and_link,
-                stack,
-                detect_params=dp,
-                progress=None if progress is _silent else _every_tenth(ch, progress),
-                **kw,
+
+        def submit(ch: str) -> Future:
+            stack, dp = jobs[ch]
+            tell = None if progress is _silent else _every_tenth(ch, progress)
+            return pool.submit(detect_and_link, stack, detect_params=dp, progress=tell, **kw)
+
+        futures = {"green": submit("green")} if "green" in jobs else {}
+        if recording.green is not None:
+            # measured while the green channel is detected: only the red one needs it
+            t0 = time.perf_counter()
+            red, bleed = bleed_correction(
+                recording.red,
+                recording.green,
+                fraction=params.stack.green_bleed_through,
+                pixel_size_um=recording.pixel_size_um,
             )
-            for ch, (stack, dp) in jobs.items()
-        }
-        results = {ch: f.result() for ch, f in futures.items()}
+            t_bleed["bleed_through"] = time.perf_counter() - t0
+            jobs["red"] = (red, params.detect_red)
+            if bleed.get("applied"):
+                progress(
+                    f"green light in the red channel: {100 * bleed['applied']:.1f} % of the "
+                    f"green signal taken out before bodies are detected ({bleed['source']})"
+                )
+        futures["red"] = submit("red")
+        results = {ch: futures[ch].result() for ch in ("red", "green") if ch in futures}
     if remote is not None:
         if worker is not None and helper is forked:
             worker.idle()
