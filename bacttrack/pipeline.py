@@ -484,6 +484,7 @@ def _quality(
         last_frame=recording.n_frames - 1,
         pairing=pairing or None,
         bleed=bleed or None,
+        fps=recording.fps,
     )
     for line in warnings:
         warn(line)

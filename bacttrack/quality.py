@@ -26,7 +26,10 @@ Chosen from the validation suite's 16 conditions (:mod:`bacttrack.synth.conditio
 - interpolated bundles (dropouts bridged, and unpaired stretches carried in the body's
   frame, :func:`bacttrack.pair_bridge.carry_bundle`; suite at 512² px x 200 frames, seed 0):
   1-4 % in the sparse-to-ordinary strict conditions, 5 % with touching cells, 7 % at 60
-  and 11 % at 120 cells per 512² -> ``MAX_INTERPOLATED_FRACTION`` = 0.12.
+  and 11 % at 120 cells per 512² -> ``MAX_INTERPOLATED_FRACTION`` = 0.12;
+- the frame rate: the suite draws its scenes at 50, 100 and 200 frames/s
+  (``VALIDATED_FPS``); at 25 frames/s its baseline had 18 identity changes per 1000
+  cell-frames (0.8 at 100).
 
 Re-derive them when the suite's scenes or the detector change. Checked again for 0.2.0.dev1
 (``detect.settings.SPLIT_DEPTH`` 0.85; 512² x 200 frames, seed 0): strict conditions
@@ -70,6 +73,8 @@ MAX_AMBIGUOUS_FRACTION = 0.08
 MAX_INTERPOLATED_FRACTION = 0.12
 MAX_SPLIT_FRACTION = 0.22
 MAX_BODY_INTERPOLATED_FRACTION = 0.08
+#: frame rates of the suite's scenes (fps_50, the paper's 100, fps_200)
+VALIDATED_FPS = (50.0, 200.0)
 # an end this close to the field's edge is a cell leaving the field, not a lost track
 BORDER_UM = 2.0
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -131,6 +136,7 @@ def quality_check(
     last_frame: int | None = None,
     pairing: dict[str, Any] | None = None,
     bleed: dict[str, Any] | None = None,
+    fps: float | None = None,
 ) -> tuple[dict[str, Any], list[str]]:
     """Quality figures of one analysis and warnings where they leave the validated range.
 
@@ -151,6 +157,8 @@ def quality_check(
         The bleed-through measure of :func:`bacttrack.detect.unmix.bleed_correction`;
         passed through as ``green_in_red`` (no warning: an estimate too unclean to apply
         is as often a body under every bundle as green light in the red channel).
+    fps : float, optional
+        The recording's frame rate, checked against :data:`VALIDATED_FPS`.
 
     Returns
     -------
@@ -208,8 +216,11 @@ def quality_check(
             "max_interpolated_fraction": MAX_INTERPOLATED_FRACTION,
             "max_split_fraction": MAX_SPLIT_FRACTION,
             "max_body_interpolated_fraction": MAX_BODY_INTERPOLATED_FRACTION,
+            "validated_fps": list(VALIDATED_FPS),
         },
     }
+    if fps is not None:
+        figures["fps"] = float(fps)
     if pairing:
         figures["unambiguous_pairs"] = pairing.get("n_unambiguous_pairs")
         figures["unambiguous_p_len_quantiles_um"] = pairing.get("p_len_quantiles_um")
@@ -220,8 +231,20 @@ def quality_check(
 
 def _warnings(f: dict[str, Any]) -> list[str]:
     out = []
+    fps, (lo, hi) = f.get("fps"), VALIDATED_FPS
+    if fps is not None and not lo <= fps <= hi:
+        out.append(
+            f"quality: {fps:g} frames/s lies outside the frame rates the suite validated "
+            f"({lo:g}-{hi:g}); "
+            + (
+                "cells move far between frames, so identity and frame labels are less "
+                "certain (25 frames/s: 18 identity changes per 1000 cell-frames)"
+                if fps < lo
+                else "the durations scaled to it are untested (bacttrack.frame_rate)"
+            )
+        )
     if not f["cell_frames"]:
-        return ["quality: no cell-frames (nothing detected or linked)"]
+        return [*out, "quality: no cell-frames (nothing detected or linked)"]
     if f["paired_fraction"] < MIN_PAIRED_FRACTION:
         out.append(
             f"quality: only {f['paired_fraction']:.0%} of cell-frames have a bundle "

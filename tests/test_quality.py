@@ -52,6 +52,18 @@ def test_clean_table_gives_no_warning():
     assert figs["ambiguous_fraction"] == 0.0
 
 
+@pytest.mark.parametrize(
+    ("fps", "warned"), [(25.0, True), (50.0, False), (100.0, False), (200.0, False), (400.0, True)]
+)
+def test_frame_rate_outside_the_validated_range_warns(fps, warned):
+    """The suite validated 50, 100 and 200 frames/s; below, cells move ~1 µm per frame."""
+    figs, warns = quality_check(frames_table(), field_um=FIELD_UM, last_frame=199, fps=fps)
+    assert figs["fps"] == fps
+    assert bool(warns) is warned
+    if warned:
+        assert len(warns) == 1 and f"{fps:g} frames/s" in warns[0]
+
+
 def test_low_paired_fraction_warns():
     figs, warns = quality_check(frames_table(paired=0.4), field_um=FIELD_UM, last_frame=199)
     assert figs["paired_fraction"] < MIN_PAIRED_FRACTION
