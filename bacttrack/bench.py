@@ -440,7 +440,7 @@ def bench_command(
 
     With --suite: accuracy on the validation suite's named conditions (bundle lengths,
     defocus, dim cells, crowding, flow, bleaching, crossing, touching and turning cells,
-    hot pixels), each against its targets.
+    hot pixels, 50 and 200 frames/s), each against its targets.
     """
     from ._io import check_output_file, json_text, output_file
     from .errors import InputError
