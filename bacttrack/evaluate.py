@@ -584,6 +584,11 @@ def check_targets(scores: dict[str, float], targets: str) -> dict[str, dict]:
     return out
 
 
+def scored_run_frames(fps: float) -> int:
+    """Frames a run needs to be scored: 10 at the paper's 100 frames/s, 0.1 s at any rate."""
+    return max(2, int(round(10 * fps / 100.0)))
+
+
 def score_recording(rec, *, params=None, workdir=None) -> tuple[dict[str, float], object]:
     """Write a synthetic recording to a TIFF, run the pipeline on it, score it.
 
@@ -611,9 +616,9 @@ def score_recording(rec, *, params=None, workdir=None) -> tuple[dict[str, float]
         t2 = time.perf_counter()
     ny, nx = rec.shape
     field = ((ny - 1) * rec.pixel_size_um, (nx - 1) * rec.pixel_size_um)
-    # runs of >= 10 frames at the paper's 100 frames/s: 0.1 s at any rate
-    min_run = max(2, int(round(10 * rec.fps / 100.0)))
-    scores = score_analysis(result, rec.frames, field_um=field, min_run_frames=min_run)
+    scores = score_analysis(
+        result, rec.frames, field_um=field, min_run_frames=scored_run_frames(rec.fps)
+    )
     scores["write_s"], scores["pipeline_s"] = t1 - t0, t2 - t1
     return scores, result
 

@@ -399,7 +399,7 @@ def analyse(
             "flow direction is taken as +y"
         )
     fps = recording.fps
-    params, scaled = for_frame_rate(params, fps)  # a no-op where run_pipeline did it
+    params, scaled = for_frame_rate(params, fps)  # a no-op where run_recording did it
     predictive = predictive_drift(drift, params)
     _, trks, t_track, bleed = track_channels(
         recording,

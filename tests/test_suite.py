@@ -40,6 +40,11 @@ def test_conditions_span_the_paper_range():
     assert condition_spec("fps_200", quick=True).n_frames == 120
 
 
+def test_runs_are_scored_from_a_tenth_of_a_second():
+    assert [evaluate.scored_run_frames(f) for f in (50.0, 100.0, 200.0)] == [5, 10, 20]
+    assert evaluate.scored_run_frames(10.0) == 2  # a run needs two frames to be one
+
+
 def test_target_classes_follow_the_issue():
     """strict: peak SNR >= 2 and <= 60 cells per 512²; crowded: >= 100 cells per 512²."""
     for name, cond in CONDITIONS.items():
