@@ -622,6 +622,7 @@ def _summary_html(summary: dict) -> str:
             ("channels", g("channels")),
             ("pixel size (µm)", f"{_fmt(g('pixel_size_um'))} ({g('pixel_size_source', '?')})"),
             ("frame rate (fps)", f"{_fmt(g('fps'))} ({g('fps_source', '?')})"),
+            ("durations scaled to it", _scaled_text(g("frame_rate_scaled"))),
             ("skipped stages", g("skipped_stages") or "none"),
         ]
     )
@@ -632,6 +633,13 @@ def _summary_html(summary: dict) -> str:
         f'<div class="card"><h3>Wall time</h3>{w}</div>'
         f'<div class="card"><h3>Recording</h3>{calib}</div></div>'
     )
+
+
+def _scaled_text(scaled: Any) -> str:
+    """``frame_rate_scaled`` of summary.json as ``key a → b`` items (``none`` at 100 fps)."""
+    if not scaled:
+        return "none"
+    return ", ".join(f"{k.split('.')[-1]} {a} → {b}" for k, (a, b) in scaled.items())
 
 
 def write_report(

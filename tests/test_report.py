@@ -180,6 +180,20 @@ def test_quality_warnings_and_missing_recording(run_dir, tmp_path):
     assert len(page.cells) == pd.read_csv(d / "frames.csv")["cell_id"].nunique()
 
 
+def test_report_names_the_durations_scaled_to_the_frame_rate(run_dir, tmp_path):
+    d = tmp_path / "run"
+    shutil.copytree(run_dir, d)
+    summary = json.loads((d / "summary.json").read_text())
+    summary["frame_rate_scaled"] = {"modes.velocity_window_frames": [5, 3]}
+    (d / "summary.json").write_text(json.dumps(summary))
+    text = "".join(parse(report.write_report(d)).text)
+    assert "velocity_window_frames 5 → 3" in text
+    summary["frame_rate_scaled"] = {}
+    (d / "summary.json").write_text(json.dumps(summary))
+    text = "".join(parse(report.write_report(d)).text)
+    assert "velocity_window_frames 5 → 3" not in text and "durations scaled to it" in text
+
+
 def test_report_without_quality_or_cells(run_dir, tmp_path):
     d = tmp_path / "run"
     shutil.copytree(run_dir, d)
