@@ -505,7 +505,8 @@ def _info(prior: LengthPrior, n_rows: int, paired: np.ndarray, amb: np.ndarray) 
             ],
         },
         "paired_fraction": float(paired.mean()) if n_rows else float("nan"),
-        "ambiguous_fraction": float(amb[paired].mean()) if paired.any() else 0.0,
+        # of the frames given a pairing, ambiguous ones too (left unpaired or bridged)
+        "ambiguous_fraction": float(amb[paired | amb].mean()) if (paired | amb).any() else 0.0,
     }
 
 
@@ -601,9 +602,12 @@ def pair_tracks(
     held = np.zeros(n, dtype=bool)
     if params.merged_body_ratio > 0:
         held |= merged_body(red, ratio=params.merged_body_ratio)
-    if params.unpair_ambiguous:
-        held |= paired & amb
     paired &= ~held
+    amb &= paired  # flagged whether or not the pair is then made
+    if params.unpair_ambiguous:
+        # a coin flip between two pairings: no detection, and open to the fill and the
+        # carry, which bridge it with the cell's own P from the frames around it
+        paired &= ~amb
     gx = np.where(paired, green["x_um"].to_numpy()[js] if len(green) else np.nan, np.nan)
     gy = np.where(paired, green["y_um"].to_numpy()[js] if len(green) else np.nan, np.nan)
     if params.ambiguity_ratio > 0:
@@ -623,7 +627,7 @@ def pair_tracks(
             "green_track_id": gid_out,
             "flag_x_um": gx,
             "flag_y_um": gy,
-            "pair_ambiguous": amb & paired,
+            "pair_ambiguous": amb,
             "flag_interpolated": np.zeros(n, dtype=bool),
             "_held": held,
         }

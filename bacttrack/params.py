@@ -480,7 +480,10 @@ class PairParams(_Params):
     # leave unpaired a body whose area exceeds this x the recording's median body area
     # (two touching or overlapping cells seen as one blob); 0 disables
     merged_body_ratio: float = 0.0
-    unpair_ambiguous: bool = False  # leave pair_ambiguous frames unpaired
+    # leave pair_ambiguous frames without a detection: the fill and the carry may bridge
+    # them from the cell's own P (suite: own bundle +0.4 points, frame labels +0.15, paired
+    # -0.7); false pairs them with the best-scoring detection
+    unpair_ambiguous: bool = True
 
     def validate(self) -> None:
         _check(self.search_radius_um > 0, "search_radius_um", "must be > 0")

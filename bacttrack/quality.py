@@ -202,7 +202,8 @@ def quality_check(
         "p_len_quantiles_um": quant,
         "fragments": len(ends),
         "fragments_per_1000": 1000.0 * len(ends) / n if n else float("nan"),
-        "ambiguous_fraction": _share(amb, paired),
+        # among the frames a pairing was chosen for: ambiguous ones are left to the carry
+        "ambiguous_fraction": _share(amb, paired | amb),
         "interpolated_fraction": _share(interp, paired),
         "split_fraction": _share(split, paired),
         # rows of a body interpolated over a gap of its track (no detection there)

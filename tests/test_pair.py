@@ -445,6 +445,34 @@ def test_merge_that_is_a_track_of_its_own_left_to_the_carry_when_asked():
         PairParams(cell_merged_intensity_ratio=-1)
 
 
+def test_a_coin_flip_between_two_cells_is_bridged_with_each_cells_own_p():
+    """Two touching swimmers side by side (1.2 µm apart) whose bundles merge for 10 frames
+    into one detection halfway between them: either body could own it. It goes to
+    neither (flagged pair_ambiguous), and the carry puts each cell's bundle back where its
+    own P says; paired by score, one cell takes the merged detection."""
+    rng = np.random.default_rng(41)
+    cells = [
+        (c, 10 + c, *cell_tracks((0.0, 1.2 * c), (25.0, 0.0), (2.9, 0.0), 90, rng=rng))
+        for c in range(2)
+    ]
+    red, green = tables(cells)
+    red = with_axis(red, cells, rng)
+    merged = green.frame.between(40, 49)
+    mid = green[merged].groupby("frame")[["x_um", "y_um"]].mean().reset_index()
+    green = pd.concat([green[~merged], mid.assign(track_id=99)], ignore_index=True)
+    out = pair_tracks(red, green, params=PARAMS)
+    during = out[out.frame.between(40, 49)]
+    assert during["green_track_id"].isna().all() and during["flag_interpolated"].all()
+    assert during["pair_ambiguous"].sum() == 10  # the chosen one of each frame
+    t = during.frame / FPS  # the noiseless bundle: body - P
+    err = np.hypot(during.flag_x_um - (25.0 * t - 2.9), during.flag_y_um - 1.2 * during.cell_id)
+    assert np.median(err) < 0.4  # the merged detection lies 0.6 µm from either bundle
+    assert out["green_track_id"].notna().sum() == 2 * 80  # every other frame its own
+    by_score = pair_tracks(red, green, params=PARAMS.replace(unpair_ambiguous=False))
+    took = by_score[by_score.frame.between(40, 49)]
+    assert (took["green_track_id"] == 99).sum() == 10
+
+
 # --------------------------------------------------------------------------- carry
 
 
