@@ -49,10 +49,12 @@ the body points anywhere (``bundle_axis_*``; it holds for a round merged body to
    dropped (brief blips); merged blobs of two bundles (``merged_intensity_ratio``) are
    left unpaired. Rows whose best alternative (another bundle for the body, another body
    for the bundle) scores within ``ambiguity_margin`` of the chosen pair are flagged
-   ``pair_ambiguous`` (kept, counted by :mod:`bacttrack.quality`; ``unpair_ambiguous``
-   leaves them unpaired). ``merged_body_ratio`` optionally unpairs bodies whose area is
-   far above the recording's median (two touching cells seen as one blob). Both trade
-   paired frames for own-bundle accuracy and are off by default.
+   ``pair_ambiguous`` (counted by :mod:`bacttrack.quality`) and, with
+   ``unpair_ambiguous`` (the default), get no detection: a coin flip between two cells
+   is left to steps 7 and 8, which bridge it with the cell's own P. On the suite this
+   traded 0.7 points of paired frames for +0.4 of own bundle and +0.15 of frame labels.
+   ``merged_body_ratio`` optionally unpairs bodies whose area is far above the
+   recording's median (two touching cells seen as one blob; off by default).
 6. Gaps of at most ``body_gap_frames`` inside a body track (bridged by gap closing:
    the body hidden under a neighbour, out of focus, missed) get rows with the body
    position interpolated (``body_interpolated``, :func:`interpolate_body_gaps`), never

@@ -21,7 +21,8 @@ Chosen from the validation suite's 16 conditions (:mod:`bacttrack.synth.conditio
   95th percentile warned above ``MAX_P95_UM`` = 4.8 µm;
 - fragment rate: 1.0-7.2 per 1000 cell-frames in the strict conditions, 11-15 crowded
   (most from cells drifting out of focus or touching) -> ``MAX_FRAGMENTS_PER_1000`` = 20;
-- ambiguous pairings: 0-2 % of the paired frames (strict), 6-6.5 % crowded ->
+- ambiguous pairings: 0-2 % of the frames given a pairing (strict), 6-6.5 % crowded
+  (since 0.2.0.dev12 they get no detection, so the share is of paired + ambiguous) ->
   ``MAX_AMBIGUOUS_FRACTION`` = 0.08;
 - interpolated bundles (dropouts bridged, and unpaired stretches carried in the body's
   frame, :func:`bacttrack.pair_bridge.carry_bundle`; suite at 512² px x 200 frames, seed 0):
