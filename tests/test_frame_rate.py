@@ -69,7 +69,7 @@ def test_values_given_are_kept_and_the_switch_turns_it_off():
 def test_scaling_is_idempotent_and_valid(fps):
     once, scaled = for_frame_rate(DEFAULTS, fps)
     twice, again = for_frame_rate(once, fps)
-    assert twice == once and (again == {} or again == scaled) and scaled
+    assert scaled and twice == once and again == {}
     assert once.modes.velocity_window_frames % 2 == 1
     PipelineParams.from_dict({s: getattr(once, s).to_dict() for s in ("link", "pair", "runs")})
 
