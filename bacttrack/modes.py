@@ -22,6 +22,13 @@ the image and the motion of one frame belong to one swimming state. Over the val
 suite (13 conditions, seeds 0-2) this raised the per-frame accuracy in every condition,
 0.9792 -> 0.9811 on average.
 
+Otherwise, where the backward and the forward velocity point apart (a reversal, after
+the drift is taken off), the frame's side of the turn comes from :func:`reversal_sides`:
+one continuous path of two lines, fitted over both windows with the turn between frames
+(``modes.locate_reversals``). Comparing the two residuals alone puts 13-20 % of the
+frames next to a reversal on the wrong side at the real localisation noise; the joint
+fit 4-8 % (tests/test_modes.py).
+
 A motor reversal shorter than the window (1-3 frames: push -> pull -> push) is averaged
 away by any of the windows; :func:`brief_reversals` finds it from the body's backward
 step where that is unmistakable, the frames inside it take the velocity of their own
@@ -167,6 +174,7 @@ def edge_preserving_velocity(
     half_width: int,
     state: np.ndarray | None = None,
     shifts: RowShifts | None = None,
+    reversal_drift_um_s: tuple[float, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """2-D velocity from the best of a centred, a backward and a forward window.
 
@@ -181,6 +189,10 @@ def edge_preserving_velocity(
     image says of each frame, e.g. whether its bundle is wrapped. Where it changes on one
     side of a frame and not on the other, the frame's velocity comes from the window on
     the unchanged side: the motion and the image of one frame belong to one swimming state.
+
+    ``reversal_drift_um_s`` (optional): where the two one-sided velocities, less this
+    drift, point apart (a reversal) and ``state`` does not decide, the frame takes the
+    side :func:`reversal_sides` puts it on, not the one with the smaller residual.
     """
     h = half_width
     shifts = shifts or RowShifts(group, frame)
@@ -196,12 +208,15 @@ def edge_preserving_velocity(
         side[same_b & (sa >= 0) & ~same_a] = -1
         side[same_a & (sb >= 0) & ~same_b] = 1
     best_vx = best_vy = best_cost = None
+    one_sided = []
     for lo, hi in ((-h, h), (-2 * h, 0), (0, 2 * h)):
         vx, rx, n = window_fit(group, frame, x, fps=fps, lo=lo, hi=hi, shifts=shifts)
         vy, ry, _ = window_fit(group, frame, y, fps=fps, lo=lo, hi=hi, shifts=shifts)
         with np.errstate(invalid="ignore", divide="ignore"):
             cost = (rx + ry) / np.maximum(n - 2, 0)
         cost = np.where((n >= 3) & np.isfinite(vx) & np.isfinite(vy), cost, np.inf)
+        if lo == 0 or hi == 0:
+            one_sided.append((vx, vy, cost))
         if lo < 0 < hi:  # centred: straddles the change
             cost = np.where(side != 0, np.inf, cost)
         else:
@@ -214,7 +229,83 @@ def edge_preserving_velocity(
         best_vx = np.where(take, vx, best_vx)
         best_vy = np.where(take, vy, best_vy)
         best_cost = np.where(take, cost, best_cost)
+    if reversal_drift_um_s is not None:
+        (bx, by, b_cost), (fx, fy, f_cost) = one_sided
+        dx, dy = reversal_drift_um_s
+        apart = (bx - dx) * (fx - dx) + (by - dy) * (fy - dy) < 0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            # where one side fits far worse (another turn inside it), its residual decides
+            close = np.maximum(b_cost, f_cost) <= KINK_COST_RATIO * np.minimum(b_cost, f_cost)
+        rows = np.flatnonzero(
+            (side == 0) & np.isfinite(b_cost) & np.isfinite(f_cost) & apart & close
+        )
+        fwd = reversal_sides(x, y, rows, shifts, width=2 * h)
+        best_vx[rows] = np.where(fwd, fx[rows], bx[rows])
+        best_vy[rows] = np.where(fwd, fy[rows], by[rows])
     return best_vx, best_vy
+
+
+# the residual per degree of freedom of two straight windows is F(6, 6)-distributed: above
+# its 99.5th percentile (about 11) one window holds more than noise and the kink fit of
+# reversal_sides, which assumes one turn, is not asked
+KINK_COST_RATIO = 10.0
+# sub-frame positions of the turn tried by reversal_sides, in frames from the frame itself
+_KINK_OFFSETS = np.linspace(-0.95, 0.95, 20)
+
+
+def reversal_sides(
+    x: np.ndarray, y: np.ndarray, rows: np.ndarray, shifts: RowShifts, *, width: int
+) -> np.ndarray:
+    """Whether each frame of ``rows`` lies after the turn next to it (True) or before it.
+
+    A motor reversal happens at some moment between two frames, not on one. Around each
+    row's frame, the body positions over offsets ``-width .. width`` are fitted by one
+    continuous path of two straight lines that meet at a turn ``tau`` frames from the
+    frame, ``-1 < tau < 1`` (least squares, both axes at once, ``tau`` on a grid of
+    0.1 frame). The frame lies after the turn where the best ``tau`` is negative. The
+    fit uses every point on both sides and the path's continuity at the turn, where
+    two separate one-sided fits compare residuals that often differ by noise alone.
+
+    Parameters
+    ----------
+    x, y : (N,) float ndarray
+        Body positions (µm), NaN where unknown.
+    rows : (M,) int ndarray
+        The rows to decide.
+    shifts : RowShifts
+        Same-track row lookups of the table.
+    width : int
+        Frames each side that enter the fit.
+
+    Returns
+    -------
+    (M,) bool ndarray
+    """
+    if not len(rows):
+        return np.zeros(0, bool)
+    k = np.arange(-width, width + 1)
+    idx = np.stack([shifts(int(o))[rows] for o in k], axis=1)  # (M, K)
+    ok = idx >= 0
+    safe = np.where(ok, idx, 0)
+    px, py = x[safe] - x[rows, None], y[safe] - y[rows, None]
+    ok &= np.isfinite(px) & np.isfinite(py)
+    w = ok.astype(float)
+    px, py = np.where(ok, px, 0.0), np.where(ok, py, 0.0)
+    kf = k.astype(float)
+    best = np.full(len(rows), np.inf)
+    best_tau = np.zeros(len(rows))
+    for tau in _KINK_OFFSETS:
+        basis = np.stack([np.ones_like(kf), kf, np.maximum(kf - tau, 0.0)])  # (3, K)
+        gram = np.einsum("ak,mk,bk->mab", basis, w, basis) + 1e-9 * np.eye(3)
+        rss = np.zeros(len(rows))
+        for p in (px, py):
+            rhs = np.einsum("ak,mk->ma", basis, w * p)
+            coef = np.linalg.solve(gram, rhs[..., None])[..., 0]
+            rss += (w * (p - coef @ basis) ** 2).sum(axis=1)
+        better = rss < best
+        best = np.where(better, rss, best)
+        best_tau = np.where(better, tau, best_tau)
+    return best_tau < 0
 
 
 # brief reversals (:func:`brief_reversals`): the clean line fits each side, in frames
@@ -417,7 +508,15 @@ def add_velocity(
                 np.isfinite(p_len), (p_len < params.wrap_threshold_um).astype(np.int8), -1
             )
         vx, vy = edge_preserving_velocity(
-            group, frame, x, y, fps=fps, half_width=h, state=state, shifts=shifts
+            group,
+            frame,
+            x,
+            y,
+            fps=fps,
+            half_width=h,
+            state=state,
+            shifts=shifts,
+            reversal_drift_um_s=(drift.vx_um_s, drift.vy_um_s) if params.locate_reversals else None,
         )
     else:
         vx = window_fit(group, frame, x, fps=fps, lo=-h, hi=h, shifts=shifts)[0]

@@ -579,6 +579,10 @@ class ModeParams(_Params):
     # ... where such a step is this many sigmas of the displacement noise from the
     # forward step the cell's speed predicts
     brief_reversal_sigmas: float = 5.0
+    # at a reversal, the frame next to it takes the side of the turn that one
+    # continuous two-line fit puts it on (modes.reversal_sides); False: the one-sided
+    # window with the smaller residual
+    locate_reversals: bool = True
 
     def validate(self) -> None:
         _check(self.wrap_threshold_um > 0, "wrap_threshold_um", "must be > 0")

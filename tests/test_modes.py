@@ -227,3 +227,45 @@ def test_turn_frame_keeps_the_old_velocity_while_its_bundle_is_old(noise_before)
     )
     assert out["vx_um_s"].iloc[10] > 15.0
     assert out["mode"].tolist() == ["pull"] * 11 + ["wrapped"] * 10
+
+
+def _reversals_between_frames(n_cells, *, sigma_um, drift, seed=1):
+    """Cells pushing +x at 25.8 µm/s that reverse to pull (16.6 µm/s) at a uniformly
+    random time between frames 10 and 11 (the bundle stays behind); positions with
+    Gaussian noise ``sigma_um``. Returns the table and the true mode of each row."""
+    rng = np.random.default_rng(seed)
+    f = np.arange(21)
+    rows = []
+    for c in range(n_cells):
+        tau = 10.0 + rng.uniform(0.0, 1.0)
+        x = np.where(f <= tau, 25.8 * f, 25.8 * tau - 16.6 * (f - tau)) / FPS
+        x = x + drift[0] * f / FPS + rng.normal(0.0, sigma_um, f.size)
+        y = drift[1] * f / FPS + rng.normal(0.0, sigma_um, f.size)
+        rows.append(
+            pd.DataFrame(
+                {"cell_id": c, "frame": f, "x_um": x, "y_um": y, "flag_x_um": x - 2.8}
+            ).assign(flag_y_um=y)
+        )
+    truth = np.tile(np.where(f <= 10, "push", "pull"), n_cells)
+    return pd.concat(rows, ignore_index=True), truth
+
+
+@pytest.mark.parametrize("drift", [(0.0, 0.0), (60.0, -30.0)])
+def test_a_reversal_between_frames_puts_each_frame_on_its_own_side(drift):
+    # localisation noise of 0.05 µm is the real recording's; the kink is placed by one
+    # continuous two-line fit (modes.reversal_sides) rather than by comparing the
+    # residuals of the two one-sided windows, which often differ by noise alone
+    table, truth = _reversals_between_frames(400, sigma_um=0.05, drift=drift)
+    d = Drift(vx_um_s=drift[0], vy_um_s=drift[1]) if any(drift) else Drift.zero()
+    edge = table["frame"].isin([10, 11]).to_numpy()
+    acc = {}
+    for locate in (False, True):
+        p = PARAMS.replace(locate_reversals=locate)
+        out = label_frames(add_velocity(table, fps=FPS, drift=d, params=p), drift=d, params=p)
+        acc[locate] = float((out["mode"].to_numpy()[edge] == truth[edge]).mean())
+        # away from the turn every frame is right either way
+        assert (out["mode"].to_numpy()[~edge] == truth[~edge]).mean() > 0.995
+    # at sigma / step = 0.05 / 0.42 the turn is placed to ~0.15 frame: >= 90 % of the two
+    # frames next to it are right (residuals alone: ~80 %)
+    assert acc[True] >= 0.90
+    assert acc[True] - acc[False] >= 0.08

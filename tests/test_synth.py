@@ -592,3 +592,41 @@ def test_variation_scene_rebuilds_from_its_params(tmp_path):
     again = synth.write_recording(info["params"], tmp_path / "b")
     assert np.array_equal(tifffile.imread(again["tif"]), rec.stack)
     assert paths["frames"].read_bytes() == again["frames"].read_bytes()
+
+
+def test_subframe_switching_mixes_only_the_step_that_holds_the_switch():
+    kw = dict(
+        n_cells=30,
+        shape=(256, 256),
+        n_frames=150,
+        seed=13,
+        render=False,
+        rotational_diffusion_rad2_s=0.0,
+        z_sigma_um=0.0,
+    )
+    legacy = synth.draw_recording(**kw).frames
+    rec = synth.draw_recording(**kw, subframe_switching=True)
+    f = rec.frames.sort_values(["cell_id", "frame"]).reset_index(drop=True)
+
+    # the modes are the legacy scene's (cell ids may differ: a cell leaves the box at
+    # another frame when its path moves), only the switching steps move
+    def counts(t):
+        return t.groupby("frame")["mode"].value_counts().sort_index()
+
+    assert counts(f).equals(counts(legacy))
+    nxt = f.groupby("cell_id").shift(-1)
+    has = nxt["frame"].notna()
+    step = np.stack([nxt["x_um"] - f["x_um"], nxt["y_um"] - f["y_um"]], axis=1)[has] * rec.fps
+    v0 = f.loc[has, ["vx_um_s", "vy_um_s"]].to_numpy()
+    v1 = nxt.loc[has, ["vx_um_s", "vy_um_s"]].to_numpy()
+    switch = (f.loc[has, "mode"] != nxt.loc[has, "mode"]).to_numpy()
+    assert switch.sum() >= 20
+    # every other step moves at the frame's own velocity ...
+    assert np.abs(step[~switch] - v0[~switch]).max() < 1e-6
+    # ... and a switching step at u * v_before + (1 - u) * v_after, u uniform in (0, 1)
+    dv = v0[switch] - v1[switch]
+    u = ((step[switch] - v1[switch]) * dv).sum(axis=1) / (dv * dv).sum(axis=1)
+    rebuilt = u[:, None] * v0[switch] + (1 - u[:, None]) * v1[switch]
+    assert np.abs(rebuilt - step[switch]).max() < 1e-6
+    assert 0.0 < u.min() and u.max() < 1.0
+    assert abs(u.mean() - 0.5) < 0.15 and u.std() > 0.2

@@ -24,7 +24,12 @@ free pole; ``orientation_deg`` in the truth) and a swim mode:
 
 Switching is a Markov chain push -> pull, pull -> wrapped (``p_pull_to_wrapped``) or
 push, wrapped -> push, with exponential run times (means ``RUN_TIME_S``) and a speed
-drawn per run (means ``SPEED_UM_S``, relative spread ``speed_spread``).
+drawn per run (means ``SPEED_UM_S``, relative spread ``speed_spread``). A run's length is
+a whole number of frames; with ``subframe_switching`` the switch itself falls at a uniform
+random moment between the run's last frame and the next run's first, so the step between
+them mixes the two velocities (the validation suite's scenes). Without it (the default,
+kept so that old scenes redraw the same) the switch falls on the new run's first frame,
+whose position was still reached at the old velocity.
 
 Orientation: rotational diffusion ``D_r`` plus a nematic restoring torque
 ``d alpha = -K sin(2 (alpha - alpha_flow)) dt + sqrt(2 D_r) dW`` whose stationary law

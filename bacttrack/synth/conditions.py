@@ -78,7 +78,8 @@ class Condition:
     scale_counts: tuple[str, ...] = ()
 
 
-_BASE: dict[str, Any] = {"bundle_length_um": (3.0, 4.0)}
+# switches fall between frames, as a Poisson process does: each frame's true mode is defined
+_BASE: dict[str, Any] = {"bundle_length_um": (3.0, 4.0), "subframe_switching": True}
 
 CONDITIONS: dict[str, Condition] = {
     c.name: c

@@ -247,6 +247,12 @@ class SceneSpec:
         Fraction of swimming cells that turn steadily (circular paths).
     turn_rate_deg_s : (float, float)
         Range of the turning cells' angular speed (sign random).
+    subframe_switching : bool
+        A mode switch happens at a uniformly random time between two frames, not on a
+        frame: the step that holds it mixes the two velocities in proportion, and each
+        frame's truth mode is the mode at that frame's time. False (the legacy scene):
+        the switch falls on the frame that starts the new run, so that frame's mode is a
+        convention (its position was reached at the old velocity).
     """
 
     n_cells: int = 20
@@ -295,6 +301,7 @@ class SceneSpec:
     touching_gap_um: float = 1.0
     turning_fraction: float = 0.0
     turn_rate_deg_s: Range = (60.0, 180.0)
+    subframe_switching: bool = False
 
     def __post_init__(self) -> None:
         for name in ("bundle_length_um", "z_offset_um", "peak_snr", "turn_rate_deg_s"):

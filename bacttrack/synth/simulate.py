@@ -446,11 +446,16 @@ def _simulate(p: dict[str, Any], rng: np.random.Generator) -> tuple[_Scene, dict
     direction = alpha + np.where((mode == PULL) | (mode == WRAPPED), np.pi, 0.0)
     is_passive = mode[0] == PASSIVE
     diff = np.where(is_passive, p["passive_diffusion_um2_s"], p["swimmer_diffusion_um2_s"])
+    step_vx, step_vy = speed * np.cos(direction), speed * np.sin(direction)
+    if p.get("subframe_switching", False):
+        step_vx, step_vy = variation.subframe_switch_steps(
+            step_vx, step_vy, mode, variation.variation_rng(p["seed"], "switch_time")
+        )
     xu, yu = simulate_positions(
         x0,
         y0,
-        speed * np.cos(direction),
-        speed * np.sin(direction),
+        step_vx,
+        step_vy,
         fps=fps,
         drift_um_s=tuple(p["drift_um_s"]),
         diffusion=diff,

@@ -15,7 +15,7 @@ import numpy as np
 from .scene import BODY_LENGTH_UM, PASSIVE, PULL, WRAPPED
 
 # one independent stream per variation: default_rng([seed, _STREAM[name]])
-_STREAM = {"cells": 101, "turning": 102, "touching": 103, "crossing": 104}
+_STREAM = {"cells": 101, "turning": 102, "touching": 103, "crossing": 104, "switch_time": 105}
 
 
 def variation_rng(seed: int, name: str) -> np.random.Generator:
@@ -61,6 +61,23 @@ def add_turning(
     rate = np.where(pick, rate, 0.0)
     t_s = np.arange(alpha.shape[0])[:, None] / fps
     return alpha + np.radians(rate)[None, :] * t_s, rate
+
+
+def subframe_switch_steps(
+    vx: np.ndarray, vy: np.ndarray, mode: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Step velocities (T, N) whose mode switches fall between frames.
+
+    Row ``t`` of the result moves a cell from frame ``t`` to ``t + 1``. Where the mode
+    changes between those frames, the switch happens a uniform fraction ``u`` of the
+    interval after frame ``t``: the step is ``u * v[t] + (1 - u) * v[t + 1]``.
+    """
+    sx, sy = vx.copy(), vy.copy()
+    t, k = np.nonzero(mode[1:] != mode[:-1])
+    u = rng.random(t.size)
+    sx[t, k] = u * vx[t, k] + (1.0 - u) * vx[t + 1, k]
+    sy[t, k] = u * vy[t, k] + (1.0 - u) * vy[t + 1, k]
+    return sx, sy
 
 
 def _swim_direction(alpha: np.ndarray, mode: np.ndarray) -> np.ndarray:
