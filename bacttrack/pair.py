@@ -24,8 +24,12 @@ the body points anywhere (``bundle_axis_*``; it holds for a round merged body to
    its track's running median intensity is two bundles seen as one blob; it is replaced
    by the two halves of its ellipse, and each body chooses between them as between any
    bundles (:func:`bacttrack.pair_merges.split_merged_bundles`; ``flag_split``,
-   ``green_track_id`` the blob's track). The filters of merged blobs live in
-   :mod:`bacttrack.pair_merges`.
+   ``green_track_id`` the blob's track). A merge that is a track of its own (a
+   neighbour's bundle and this cell's, one blob from the moment they touch) has the
+   blob's median; so after a first pass, a paired detection more than
+   ``cell_split_ratio`` times the running median of the bundles paired with the same
+   cell is split too, and everything is paired again. The filters of merged blobs live
+   in :mod:`bacttrack.pair_merges`.
 1. **Prior of |P| per recording.** A physics prior (wrapped ~0.5 µm; attached from body
    half-length, out of focus, to body half-length + half the longest bundle, in focus)
    is refined by the |P| of the recording's *unambiguous* pairs (one candidate on each
@@ -477,6 +481,25 @@ def _best_alternative(cand: _Candidates, ll: np.ndarray, chosen: np.ndarray) -> 
 # --------------------------------------------------------------------------- main
 
 
+def _cell_merges(first: pd.DataFrame, green_tracks: pd.DataFrame, ratio: float) -> pd.MultiIndex:
+    """(green track, frame) of the detections paired in ``first`` that are ``ratio`` x
+    brighter than the bundles paired with the same cell around them and were not split:
+    two bundles in one blob that is a track of its own, whose median is the blob's."""
+    det = first["green_track_id"].notna().to_numpy() & ~first["flag_split"].to_numpy(bool)
+    det &= ~first["flag_interpolated"].to_numpy(bool)
+    key = green_tracks.drop_duplicates(["track_id", "frame"]).set_index(["track_id", "frame"])
+    gid = first["green_track_id"].to_numpy(dtype=float, na_value=np.nan)
+    q = pd.MultiIndex.from_arrays(
+        [np.where(det, gid, -1).astype(np.int64), first["frame"].to_numpy()]
+    )
+    inten = key["intensity"].reindex(q).to_numpy(float).copy()
+    inten[~det] = np.nan
+    hit = merged_for_cell(
+        first["cell_id"].to_numpy(), first["frame"].to_numpy(), inten, ratio=ratio
+    )
+    return q[hit]
+
+
 def _empty_paired() -> pd.DataFrame:
     return pd.DataFrame(
         {
@@ -546,17 +569,32 @@ def pair_tracks(
     info : dict
         Only with ``return_info``.
     """
+    out, info = _pair_once(red_tracks, green_tracks, params, force=None)
+    if params.cell_split_ratio > 0 and "intensity" in green_tracks.columns and len(out):
+        force = _cell_merges(out, green_tracks, params.cell_split_ratio)
+        if len(force):
+            out, info = _pair_once(red_tracks, green_tracks, params, force=force)
+    return (out, info) if return_info else out
+
+
+def _pair_once(
+    red_tracks: pd.DataFrame,
+    green_tracks: pd.DataFrame,
+    params: PairParams,
+    *,
+    force: pd.MultiIndex | None,
+) -> tuple[pd.DataFrame, dict]:
+    """One pass of :func:`pair_tracks`; ``force``: (green track, frame) rows to split."""
     red = _clean(red_tracks, "red tracks")
     green, first_half_id = split_merged_bundles(
-        _clean(green_tracks, "green tracks"), ratio=params.split_merged_ratio, bodies=red
+        _clean(green_tracks, "green tracks"),
+        ratio=params.split_merged_ratio,
+        bodies=red,
+        force=force,
     )
     if len(red) == 0:
         out = _empty_paired()
-        return (
-            (out, _info(default_prior(params), 0, np.zeros(0, bool), np.zeros(0, bool)))
-            if return_info
-            else out
-        )
+        return out, _info(default_prior(params), 0, np.zeros(0, bool), np.zeros(0, bool))
     n = len(red)
     gsel = np.full(n, -1, dtype=np.int64)
     amb = np.zeros(n, dtype=bool)
@@ -655,8 +693,6 @@ def pair_tracks(
             held=held,
         )
     out = parent_ids(out, first_half_id)[PAIRED_COLUMNS]
-    if return_info:
-        return out, _info(
-            prior, n, out["flag_x_um"].notna().to_numpy(), out["pair_ambiguous"].to_numpy()
-        )
-    return out
+    return out, _info(
+        prior, n, out["flag_x_um"].notna().to_numpy(), out["pair_ambiguous"].to_numpy()
+    )

@@ -124,7 +124,11 @@ SPLIT_SIDE_GAP_FRAMES = 3
 
 
 def split_merged_bundles(
-    green: pd.DataFrame, *, ratio: float, bodies: pd.DataFrame | None = None
+    green: pd.DataFrame,
+    *,
+    ratio: float,
+    bodies: pd.DataFrame | None = None,
+    force: pd.MultiIndex | None = None,
 ) -> tuple[pd.DataFrame, int]:
     """Replace each bundle detection far brighter than its track's usual by its two halves.
 
@@ -154,6 +158,9 @@ def split_merged_bundles(
         ``ratio`` x the recording's median bundle is split too, its halves displaced
         like the bodies (``centre +- (body_1 - body_2) / 2``): side by side, the two
         bundles lie as the two bodies do.
+    force : MultiIndex, optional
+        (``track_id``, ``frame``) of rows to split whatever their brightness (the second
+        pass of :func:`bacttrack.pair.pair_tracks`, ``pair.cell_split_ratio``).
 
     Returns
     -------
@@ -164,15 +171,23 @@ def split_merged_bundles(
         split. A half id ``h`` belongs to the track ``(h - first_id) // 2``.
     """
     need = {"intensity", "major_um", "orientation_deg"}
-    if ratio <= 0 or not len(green) or not need <= set(green.columns):
+    forced = force is not None and len(force) > 0
+    if (ratio <= 0 and not forced) or not len(green) or not need <= set(green.columns):
         return green, -1
     g = green.sort_values(["track_id", "frame"], kind="stable").reset_index(drop=True)
-    ref = _running_median(g, "track_id", "intensity", SPLIT_WINDOW_FRAMES).to_numpy()
-    # a track whose median is not positive (background-level objects) has no "twice"
-    sel = np.flatnonzero((g["intensity"].to_numpy(float) > ratio * ref) & (ref > 0))
+    over = np.zeros(len(g), dtype=bool)
+    if ratio > 0:
+        ref = _running_median(g, "track_id", "intensity", SPLIT_WINDOW_FRAMES).to_numpy()
+        # a track whose median is not positive (background-level objects) has no "twice"
+        over = (g["intensity"].to_numpy(float) > ratio * ref) & (ref > 0)
+    if forced:
+        over |= pd.MultiIndex.from_arrays([g["track_id"], g["frame"]]).isin(force)
+    sel = np.flatnonzero(over)
     sel = sel[np.isfinite(g["major_um"].to_numpy(float)[sel])]
     sel = sel[np.isfinite(g["orientation_deg"].to_numpy(float)[sel])]
-    p_sel, p_dx, p_dy = _side_by_side(g, bodies, ratio, exclude=sel)
+    p_sel, p_dx, p_dy = (
+        _side_by_side(g, bodies, ratio, exclude=sel) if ratio > 0 else (sel[:0], [], [])
+    )
     if not len(sel) and not len(p_sel):
         return green, -1
     dx, dy = half_offsets(

@@ -464,6 +464,11 @@ class PairParams(_Params):
     # frames) into the two halves of its ellipse, one per merged bundle, before the
     # assignment (flag_split); 0 disables
     split_merged_ratio: float = 1.6
+    # ... and, after a first pass, split in the same way a paired detection this much
+    # brighter than the running median (51 frames) of the bundles paired with the same
+    # cell, then pair again: a merge that is a track of its own (its median is the
+    # blob's); 0 disables
+    cell_split_ratio: float = 1.4
     # interpolate a paired bundle over detector dropouts up to this long; 0 disables
     fill_gap_frames: int = 2
     # carry the bundle over longer unpaired stretches in the body's frame (P turned with
@@ -496,6 +501,11 @@ class PairParams(_Params):
             self.split_merged_ratio == 0 or self.split_merged_ratio > 1,
             "split_merged_ratio",
             "must be > 1 (a blob brighter than one bundle), or 0 to disable",
+        )
+        _check(
+            self.cell_split_ratio == 0 or self.cell_split_ratio > 1,
+            "cell_split_ratio",
+            "must be > 1 (a blob brighter than the cell's bundle), or 0 to disable",
         )
         _check(
             self.cell_merged_intensity_ratio >= 0,

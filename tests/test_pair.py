@@ -680,7 +680,9 @@ def test_merged_blob_split_gives_each_cell_its_own_half():
     assert (p_len < 1.1).all()  # still wrapped by the paper's threshold
     assert not out.loc[~out.frame.between(30, 69), "flag_split"].any()
     # without the split cell 0 has the blob's centre (|P| up to 1.2 µm) or nothing
-    plain = pair_tracks(red, green, params=PARAMS.replace(split_merged_ratio=0.0))
+    plain = pair_tracks(
+        red, green, params=PARAMS.replace(split_merged_ratio=0.0, cell_split_ratio=0.0)
+    )
     q0 = plain[(plain.cell_id == 0) & plain.frame.between(30, 69)]
     bundle0 = truth[0][2][30:70]
     q_err = np.hypot(q0.flag_x_um - bundle0[:, 0], q0.flag_y_um - bundle0[:, 1])
@@ -762,3 +764,60 @@ def test_cell_p_term_favours_the_cells_own_p_length():
     )
     with pytest.raises(ValueError, match="cell_p_weight"):
         PairParams(cell_p_weight=1.0)
+
+
+def test_a_merge_that_is_a_track_of_its_own_is_split_by_the_cells_own_brightness():
+    """Two pushers whose bundles (1.2 µm apart, side by side across cell 1's axis) are
+    seen for 15 frames as one blob, a new track whose median is the blob's: the track's
+    median cannot flag it. Cell 0's bundle (1000 counts) outshines cell 1's (600), so
+    the blob's centre lies 0.45 µm from cell 0's bundle and 0.75 µm from cell 1's, along
+    cell 1's axis: cell 1 takes it. The second pass (pair.cell_split_ratio) sees a
+    detection 2.7 x as bright as the bundles cell 1 is paired with around it, splits it
+    into the halves of its ellipse, and each cell pairs with the half on its side."""
+    rng = np.random.default_rng(5)
+    n, kw = 80, dict(rng=rng, noise=(0.02, 0.03))
+    cells = [
+        (0, 40, *cell_tracks((0.0, 0.0), (0.0, 20.0), (0.0, 3.0), n, **kw)),
+        (1, 41, *cell_tracks((4.2, -3.0), (0.0, 20.0), (3.0, 0.0), n, **kw)),
+    ]
+    red, green = tables(cells)
+    red = with_axis(red, cells, rng, sigma_deg=3.0)
+    green["intensity"] = np.where(green.track_id == 40, 1000.0, 600.0)
+    green["major_um"] = 3.5
+    green["orientation_deg"] = np.where(green.track_id == 40, 90.0, 0.0)
+    b0, b1 = cells[0][4], cells[1][4]  # the bundle detections (with noise)
+    during = np.arange(30, 45)
+    w0 = 1000.0 / 1600.0
+    blob = pd.DataFrame(
+        {
+            "track_id": 99,
+            "frame": during,
+            "x_um": w0 * b0[during, 0] + (1 - w0) * b1[during, 0],
+            "y_um": w0 * b0[during, 1] + (1 - w0) * b1[during, 1],
+            "intensity": 1600.0,
+            # halves 0.83 x major / 4 = 0.6 µm either side of the centre, along x
+            "major_um": 0.6 * 4.0 / 0.83,
+            "orientation_deg": 0.0,
+        }
+    )
+    green = pd.concat([green[~green.frame.isin(during)], blob], ignore_index=True)
+    t = during / FPS
+    truth = {0: (0.0, 20.0 * t - 3.0), 1: (1.2, 20.0 * t - 3.0)}  # the true bundles
+
+    def rows_and_error(out, c):
+        rows = out[(out.cell_id == c) & out.frame.isin(during)]
+        tx, ty = truth[c]
+        return rows, np.hypot(rows.flag_x_um.to_numpy() - tx, rows.flag_y_um.to_numpy() - ty)
+
+    plain = pair_tracks(red, green, params=PARAMS.replace(cell_split_ratio=0.0))
+    rows, err = rows_and_error(plain, 1)
+    assert (rows["green_track_id"] == 99).all() and rows["green_track_id"].notna().all()
+    assert (err > 0.6).all()  # cell 1's P ends at the blob's centre
+    out = pair_tracks(red, green, params=PARAMS)
+    for c in (0, 1):
+        rows, err = rows_and_error(out, c)
+        assert rows["flag_split"].all() and (rows["green_track_id"] == 99).all()
+        assert err.max() < 0.25  # each half lies 0.15 µm beyond its cell's bundle
+    assert not out.loc[~out.frame.isin(during), "flag_split"].any()
+    with pytest.raises(ValueError, match="cell_split_ratio"):
+        PairParams(cell_split_ratio=0.5)
