@@ -52,7 +52,14 @@ in the strict conditions but touching cells, 9.3-19.6 % with touching cells (4 p
 the true one and 95-97 % are the cell's own -> ``MAX_SPLIT_FRACTION`` = 0.22. And for
 0.2.0.dev10 (body rows interpolated over gaps of <= 10 frames, ``pair.body_gap_frames``;
 seeds 0-2): 0.3-2.6 % of the rows in the strict conditions but touching cells, 3.3-5.3 %
-with touching cells, 2.4-3.5 % crowded -> ``MAX_BODY_INTERPOLATED_FRACTION`` = 0.08.
+with touching cells, 2.4-3.5 % crowded -> ``MAX_BODY_INTERPOLATED_FRACTION`` = 0.08. And
+for 0.2.0.dev14 (merged blobs also split by the cell's own bundle brightness,
+``pair.cell_split_ratio``; seeds 0-2, the suite's scenes and a second draw of them with
+the legacy switching): split bundles 0.5-11.7 % of the paired frames in the strict
+conditions but touching cells, 10.4-23.5 % with touching cells, 12-15 % crowded ->
+``MAX_SPLIT_FRACTION`` = 0.25; interpolated 0.6-11.3 %, body rows interpolated
+0.3-5.3 %, fragments <= 3.9 per 1000, ambiguous <= 3.1 %, median |P| 2.38-3.20 µm:
+inside the other ranges.
 """
 
 from __future__ import annotations
@@ -72,7 +79,7 @@ MAX_P95_UM = 4.8
 MAX_FRAGMENTS_PER_1000 = 20.0
 MAX_AMBIGUOUS_FRACTION = 0.08
 MAX_INTERPOLATED_FRACTION = 0.12
-MAX_SPLIT_FRACTION = 0.22
+MAX_SPLIT_FRACTION = 0.25
 MAX_BODY_INTERPOLATED_FRACTION = 0.08
 #: frame rates of the suite's scenes (fps_50, the paper's 100, fps_200)
 VALIDATED_FPS = (50.0, 200.0)
