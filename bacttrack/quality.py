@@ -297,7 +297,7 @@ def _warnings(f: dict[str, Any]) -> list[str]:
             f"quality: {f['split_fraction']:.0%} of bundle positions are halves of blobs split "
             f"as two merged bundles (validated <= {MAX_SPLIT_FRACTION:.0%}): bundles touch "
             "often (a crowded field) or their brightness jumps (focus); P of those frames is "
-            "less certain ([pair] split_merged_ratio)"
+            "less certain ([pair] split_merged_ratio, cell_split_ratio)"
         )
     bi = f.get("body_interpolated_fraction", float("nan"))
     if np.isfinite(bi) and bi > MAX_BODY_INTERPOLATED_FRACTION:
