@@ -27,9 +27,9 @@ the drift is taken off), the frame's side of the turn comes from :func:`reversal
 one continuous path of two lines, fitted over both windows with the turn between frames
 (``modes.locate_reversals``). Comparing the two residuals alone puts 13-20 % of the
 frames next to a reversal on the wrong side at the real localisation noise; the joint
-fit 4-8 % (tests/test_modes.py). Only turns that the two velocities show beyond their
-noise are fitted (``REVERSAL_SIGMAS``): a Brownian cell's windows point apart half the
-time, and there the fit would only cost time.
+fit 4-8 % (tests/test_modes.py). A Brownian cell's two windows point apart half the
+time, so the fit is vectorised: every complete window shares one projection per turn
+position.
 
 A motor reversal shorter than the window (1-3 frames: push -> pull -> push) is averaged
 away by any of the windows; :func:`brief_reversals` finds it from the body's backward
@@ -218,7 +218,7 @@ def edge_preserving_velocity(
             cost = (rx + ry) / np.maximum(n - 2, 0)
         cost = np.where((n >= 3) & np.isfinite(vx) & np.isfinite(vy), cost, np.inf)
         if lo == 0 or hi == 0:
-            one_sided.append((vx, vy, cost, n))
+            one_sided.append((vx, vy, cost))
         if lo < 0 < hi:  # centred: straddles the change
             cost = np.where(side != 0, np.inf, cost)
         else:
@@ -232,18 +232,14 @@ def edge_preserving_velocity(
         best_vy = np.where(take, vy, best_vy)
         best_cost = np.where(take, cost, best_cost)
     if reversal_drift_um_s is not None:
-        (bx, by, b_cost, b_n), (fx, fy, f_cost, f_n) = one_sided
+        (bx, by, b_cost), (fx, fy, f_cost) = one_sided
         dx, dy = reversal_drift_um_s
         apart = (bx - dx) * (fx - dx) + (by - dy) * (fy - dy) < 0
         with np.errstate(invalid="ignore", divide="ignore"):
             # where one side fits far worse (another turn inside it), its residual decides
             close = np.maximum(b_cost, f_cost) <= KINK_COST_RATIO * np.minimum(b_cost, f_cost)
-            # ... and only a turn the velocities show beyond their noise is fitted: a
-            # Brownian cell's two windows point apart half the time
-            var = _slope_variance(b_cost, b_n, fps) + _slope_variance(f_cost, f_n, fps)
-            real = (bx - fx) ** 2 + (by - fy) ** 2 > 2.0 * REVERSAL_SIGMAS**2 * var
         ok = np.isfinite(b_cost) & np.isfinite(f_cost)
-        rows = np.flatnonzero((side == 0) & ok & apart & close & real)
+        rows = np.flatnonzero((side == 0) & ok & apart & close)
         fwd = reversal_sides(x, y, rows, shifts, width=2 * h)
         best_vx[rows] = np.where(fwd, fx[rows], bx[rows])
         best_vy[rows] = np.where(fwd, fy[rows], by[rows])
@@ -254,17 +250,6 @@ def edge_preserving_velocity(
 # its 99.5th percentile (about 11) one window holds more than noise and the kink fit of
 # reversal_sides, which assumes one turn, is not asked
 KINK_COST_RATIO = 10.0
-# a reversal is fitted where the two one-sided velocities differ by more than this many
-# standard errors per axis (a swimmer's reversal at the real noise: about 19)
-REVERSAL_SIGMAS = 3.0
-
-
-def _slope_variance(cost: np.ndarray, n: np.ndarray, fps: float) -> np.ndarray:
-    """Variance per axis of a window's slope: the residual variance per axis (``cost``
-    sums both axes) over sum((t - mean t)^2) of ``n`` frames in a row."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return (cost / 2.0) / (n * (n * n - 1.0) / 12.0 / fps**2)
-
 
 # sub-frame positions of the turn tried by reversal_sides, in frames from the frame itself
 _KINK_OFFSETS = np.linspace(-0.95, 0.95, 20)
