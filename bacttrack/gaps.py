@@ -16,7 +16,7 @@ import pandas as pd
 
 from .params import LinkParams
 
-__all__ = ["bridge_merges", "close_gaps_lap"]
+__all__ = ["bridge_merges", "close_gaps_lap", "close_long_gaps"]
 
 # motion residual scale of the encounter test (µm): localisation and swimming jitter
 ENCOUNTER_SIGMA_UM = 0.2
@@ -443,3 +443,122 @@ def bridge_merges(
             last[p] = int(frame[rows_of[p][-1]])
             heapq.heappush(ends, (last[p], p))
     return df.assign(particle=part)
+
+
+# --------------------------------------------------------------------------- long gaps
+
+# frames over which a track's swimming speed is measured (longer than the localisation
+# noise's reach: 5 frames at 100 fps move a 25 µm/s cell 1.25 µm against ~0.07 µm of noise)
+LONG_GAP_LAG_FRAMES = 5
+# an end or a start this close (µm) to the outermost detections may be a cell leaving or
+# entering the field: never joined over a long gap
+LONG_GAP_EDGE_UM = 1.5
+
+
+LONG_GAP_RATIO = 4.0
+
+
+def _best_of_groups(key: np.ndarray, score: np.ndarray, ratio: float) -> np.ndarray:
+    """Per entry: whether it is its ``key`` group's best by ``ratio`` x the runner-up
+    (a lone entry always is)."""
+    order = np.lexsort((-score, key))
+    k, sc = key[order], score[order]
+    head = np.r_[True, k[1:] != k[:-1]]
+    nxt_same = np.r_[k[1:] == k[:-1], False]
+    second = np.where(nxt_same, np.r_[sc[1:], 0.0], 0.0)
+    ok = np.zeros(len(key), dtype=bool)
+    ok[order] = head & (sc >= ratio * second)
+    return ok
+
+
+def _swim_speed(df: pd.DataFrame, lag: int, fps: float) -> pd.Series:
+    """Per particle: median speed (µm/s) over ``lag``-detection steps, in ``_x, _y``."""
+    g = df.groupby("particle", sort=True)
+    dx = df["_x"] - g["_x"].shift(lag)
+    dy = df["_y"] - g["_y"].shift(lag)
+    dt = (df["frame"] - g["frame"].shift(lag)) / fps
+    speed = np.hypot(dx, dy) / dt
+    return speed.groupby(df["particle"]).median()
+
+
+def close_long_gaps(
+    linked: pd.DataFrame,
+    *,
+    max_gap_frames: int,
+    min_gap_frames: int,
+    min_frames: int,
+    fps: float,
+    base_um: float = 1.0,
+) -> pd.DataFrame:
+    """Join a track end to a later track start where nothing else could be that cell.
+
+    A cell that swims out of focus for longer than gap closing reaches (a dim cell, a
+    cell drifting in z) comes back as a new track. Over ``min_gap_frames`` to
+    ``max_gap_frames`` frames a cell swimming at ``v`` lies within ``base_um + v x gap``
+    of where it was lost, ``v`` the larger of the two tracks' median swimming speeds. The
+    end and the start are joined only when each is the other's only candidate: no other
+    end could have become that start, and no other start that end. Where cells crowd, the
+    reach holds several and nothing is joined; a cell's track is then broken, never
+    swapped. Ends and starts by the field's border (a cell leaving or entering) and
+    tracks shorter than ``min_frames`` take no part.
+
+    ``linked``: trackpy's output with ``particle``, ``frame``, co-moving ``_x``, ``_y``
+    and lab ``x_um``, ``y_um``; returned with ``particle`` merged along the joins.
+    """
+    if max_gap_frames < min_gap_frames or linked["particle"].nunique() < 2:
+        return linked
+    df = linked.sort_values(["particle", "frame"], kind="stable")
+    size = df.groupby("particle")["frame"].transform("size")
+    df = df[size >= min_frames]
+    if df["particle"].nunique() < 2:
+        return linked
+    speed = _swim_speed(df, LONG_GAP_LAG_FRAMES, fps).fillna(0.0)
+    g = df.groupby("particle", sort=True)
+    last, first = g.tail(1).set_index("particle"), g.head(1).set_index("particle")
+    x0, x1 = df["x_um"].min() + LONG_GAP_EDGE_UM, df["x_um"].max() - LONG_GAP_EDGE_UM
+    y0, y1 = df["y_um"].min() + LONG_GAP_EDGE_UM, df["y_um"].max() - LONG_GAP_EDGE_UM
+
+    def inner(t: pd.DataFrame) -> pd.DataFrame:
+        x, y = t["x_um"], t["y_um"]
+        return t[(x > x0) & (x < x1) & (y > y0) & (y < y1)]
+
+    ends, starts = inner(last), inner(first)
+    if not len(ends) or not len(starts):
+        return linked
+    starts = starts.sort_values("frame", kind="stable")
+    fs = starts["frame"].to_numpy()
+    fe = ends["frame"].to_numpy()
+    # candidate pairs: each end with the starts min_gap..max_gap frames after it
+    lo = np.searchsorted(fs, fe + min_gap_frames, side="left")
+    hi = np.searchsorted(fs, fe + max_gap_frames, side="right")
+    n = np.maximum(hi - lo, 0)
+    ie = np.repeat(np.arange(len(fe)), n)
+    js = np.repeat(lo, n) + np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+    gap = fs[js] - fe[ie]
+    dist = np.hypot(
+        starts["_x"].to_numpy()[js] - ends["_x"].to_numpy()[ie],
+        starts["_y"].to_numpy()[js] - ends["_y"].to_numpy()[ie],
+    )
+    v = np.maximum(
+        speed.reindex(ends.index).to_numpy()[ie], speed.reindex(starts.index).to_numpy()[js]
+    )
+    reach = base_um + v * gap / fps
+    keep = (dist <= reach) & (ends.index.to_numpy()[ie] != starts.index.to_numpy()[js])
+    ie, js, dist, reach = ie[keep], js[keep], dist[keep], reach[keep]
+    # the start lies in the disc the cell could reach, nearer its middle the likelier
+    # (cells seldom swim straight for the whole gap): the join must be LONG_GAP_RATIO x
+    # likelier than the next best reading, for the end (other starts) and for the start
+    # (other ends) alike
+    dens = np.exp(-2.0 * (dist / reach) ** 2) / reach**2
+    ok = _best_of_groups(ie, dens, LONG_GAP_RATIO) & _best_of_groups(js, dens, LONG_GAP_RATIO)
+    ie, js = ie[ok], js[ok]
+    if not len(ie):
+        return linked
+    joins = dict(zip(starts.index.to_numpy()[js].tolist(), ends.index.to_numpy()[ie].tolist()))
+    root: dict[int, int] = {}
+    for b in sorted(joins, key=lambda p: first.loc[p, "frame"]):
+        a = joins[b]
+        root[b] = root.get(a, a)
+    part = linked["particle"].to_numpy()
+    mapped = pd.Series(part).map(root).fillna(pd.Series(part)).to_numpy(np.int64)
+    return linked.assign(particle=mapped)

@@ -38,7 +38,16 @@ import pandas as pd
 from ._imports import import_trackpy
 from .detect import DETECTION_COLUMNS
 from .errors import InputError
-from .gaps import _line, _look, _mismatch, _seg, _unlike, bridge_merges, close_gaps_lap
+from .gaps import (
+    _line,
+    _look,
+    _mismatch,
+    _seg,
+    _unlike,
+    bridge_merges,
+    close_gaps_lap,
+    close_long_gaps,
+)
 from .params import LinkParams
 
 __all__ = ["TRACK_COLUMNS", "empty_tracks", "link_channel"]
@@ -177,6 +186,14 @@ def _link_in_frame(
             fit_frames=params.gap_fit_frames,
             fps=fps,
         )
+        if params.long_gap_s > 0:
+            linked = close_long_gaps(
+                linked,
+                max_gap_frames=int(round(params.long_gap_s * fps)),
+                min_gap_frames=params.gap_close_frames + 2,
+                min_frames=params.min_track_frames,
+                fps=fps,
+            )
     return _finish(linked.drop(columns=["_x", "_y"]), params.min_track_frames)
 
 

@@ -391,6 +391,10 @@ class LinkParams(_Params):
     # detection (a cell out of focus) may be joined over gaps up to this long
     dim_gap_frames: int = 15
     dim_intensity_fraction: float = 0.6
+    # a track end and a later start up to this long after (s) are joined when each is the
+    # other's only candidate within the cell's swimming reach (a cell out of focus for
+    # longer than the gap closing reaches); 0 disables
+    long_gap_s: float = 1.0
 
     def validate(self) -> None:
         _check(self.max_speed_um_s > 0, "max_speed_um_s", "must be > 0")
@@ -406,6 +410,7 @@ class LinkParams(_Params):
         _check(self.merge_radius_um > 0, "merge_radius_um", "must be > 0 (µm)")
         _check(self.dim_gap_frames >= 0, "dim_gap_frames", "must be >= 0")
         _check(0 <= self.dim_intensity_fraction <= 1, "dim_intensity_fraction", "must be in [0, 1]")
+        _check(self.long_gap_s >= 0, "long_gap_s", "must be >= 0 (s; 0 disables)")
 
 
 @dataclass(frozen=True)

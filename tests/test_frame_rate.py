@@ -106,10 +106,13 @@ def test_a_gap_is_closed_by_its_duration_not_its_frame_count(fps, hidden_s, one_
     5-frame count would do the opposite at 200 and 50 fps."""
     det = _swimmer(fps, hidden_s)
     params, _ = for_frame_rate(DEFAULTS, fps)
-    n_tracks = link_channel(det, params=params.link, fps=fps).track_id.nunique()
+    # the gap closing alone: the long-gap step (in seconds already) would join a lone cell
+    link = params.link.replace(long_gap_s=0.0)
+    n_tracks = link_channel(det, params=link, fps=fps).track_id.nunique()
     assert (n_tracks == 1) is one_track
     if fps != 100.0:
-        bare = link_channel(det, params=DEFAULTS.link, fps=fps).track_id.nunique()
+        bare_link = DEFAULTS.link.replace(long_gap_s=0.0)
+        bare = link_channel(det, params=bare_link, fps=fps).track_id.nunique()
         assert (bare == 1) is not one_track
 
 

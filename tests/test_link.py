@@ -191,8 +191,10 @@ def test_gap_longer_than_limit_is_not_joined():
     rng = np.random.default_rng(11)
     frames = [f for f in range(100) if not 40 <= f < 47]  # 7 frames missing
     d = _path((0.0, 0.0), (25.0, 0.0), frames, truth=0, rng=rng)
-    assert link_channel(d, params=LinkParams(), fps=FPS).track_id.nunique() == 2
-    wide = LinkParams(gap_close_frames=8)
+    # the gap closing's own limit (the long-gap step, which would join a lone cell, off)
+    lap = LinkParams(long_gap_s=0.0)
+    assert link_channel(d, params=lap, fps=FPS).track_id.nunique() == 2
+    wide = LinkParams(gap_close_frames=8, long_gap_s=0.0)
     assert link_channel(d, params=wide, fps=FPS).track_id.nunique() == 1
 
 
@@ -288,8 +290,76 @@ def test_bright_cell_gap_is_not_joined_as_a_defocus_gap():
     rng = np.random.default_rng(22)
     frames = [f for f in range(100) if not 40 <= f < 52]
     d = _path((0.0, 0.0), (20.0, 0.0), frames, truth=0, rng=rng)
-    trk = link_channel(d, params=LinkParams(), fps=FPS)
+    trk = link_channel(d, params=LinkParams(long_gap_s=0.0), fps=FPS)
     assert trk.track_id.nunique() == 2
+
+
+# ------------------------------------------------------------------------ long gaps
+
+
+def _field_corners(rng, frames=range(150)):
+    """Two still cells that set the field's extent (0-50 µm) far from the action."""
+    return [
+        _path((1.0, 1.0), (0.0, 0.0), frames, truth=90, rng=rng),
+        _path((49.0, 49.0), (0.0, 0.0), frames, truth=91, rng=rng),
+    ]
+
+
+def test_a_lone_cell_lost_for_longer_than_gap_closing_keeps_its_track():
+    """A cell swimming at 25 µm/s is missed for 40 frames (0.4 s out of focus) and comes
+    back 10 µm on, the only new track within its reach: one track. Without the long-gap
+    step (``long_gap_s=0``) it is two."""
+    rng = np.random.default_rng(31)
+    frames = [f for f in range(150) if not 50 <= f < 90]
+    d = pd.concat(
+        [
+            _path((10.0, 20.0), (25.0, 0.0), frames, truth=0, rng=rng),
+            _path((10.0, 35.0), (-20.0, 0.0), range(150), truth=1, rng=rng),
+            *_field_corners(rng),
+        ]
+    )
+    trk = link_channel(d, params=LinkParams(), fps=FPS)
+    assert trk[trk.truth == 0].track_id.nunique() == 1 and _pure(trk)
+    off = link_channel(d, params=LinkParams(long_gap_s=0.0), fps=FPS)
+    assert off[off.truth == 0].track_id.nunique() == 2
+    # and a gap longer than long_gap_s stays open
+    short = link_channel(d, params=LinkParams(long_gap_s=0.3), fps=FPS)
+    assert short[short.truth == 0].track_id.nunique() == 2
+
+
+def test_two_cells_lost_together_are_left_broken_not_guessed():
+    """Two cells side by side 1.5 µm apart are both lost for 30 frames and come back: each
+    end has two starts within reach, equally likely, so nothing is joined; no track ever
+    carries both cells."""
+    rng = np.random.default_rng(32)
+    frames = [f for f in range(150) if not 50 <= f < 80]
+    d = pd.concat(
+        [
+            _path((10.0, 20.0), (25.0, 0.0), frames, truth=0, rng=rng),
+            _path((10.0, 21.5), (25.0, 0.0), frames, truth=1, rng=rng),
+            *_field_corners(rng),
+        ]
+    )
+    trk = link_channel(d, params=LinkParams(), fps=FPS)
+    assert _pure(trk)
+    assert trk[trk.truth.isin([0, 1])].track_id.nunique() == 4
+
+
+def test_a_cell_lost_at_the_border_is_not_joined_to_a_newcomer():
+    """A track ending by the field's edge is a cell that may have left: a track starting
+    within reach 30 frames later is not joined to it (nor is one starting by the edge)."""
+    rng = np.random.default_rng(33)
+    d = pd.concat(
+        [
+            # (positions at frame f: start + velocity x f / FPS) ends at x = 48.5 by frame 49
+            _path((36.25, 20.0), (25.0, 0.0), range(0, 50), truth=0, rng=rng),
+            # starts at (46, 24) at frame 80, 4.7 µm from that end, heading inwards
+            _path((66.0, 24.0), (-25.0, 0.0), range(80, 150), truth=1, rng=rng),
+            *_field_corners(rng),
+        ]
+    )
+    trk = link_channel(d, params=LinkParams(), fps=FPS)
+    assert _pure(trk) and trk[trk.truth.isin([0, 1])].track_id.nunique() == 2
 
 
 def _touching_pair(rng, *, blob_below_um=1.5, intensities=(4000.0, 8000.0), speed=25.0):
