@@ -554,7 +554,8 @@ def close_long_gaps(
     ie, js = ie[ok], js[ok]
     if not len(ie):
         return linked
-    joins = dict(zip(starts.index.to_numpy()[js].tolist(), ends.index.to_numpy()[ie].tolist()))
+    new, old = starts.index.to_numpy()[js].tolist(), ends.index.to_numpy()[ie].tolist()
+    joins = dict(zip(new, old, strict=True))
     root: dict[int, int] = {}
     for b in sorted(joins, key=lambda p: first.loc[p, "frame"]):
         a = joins[b]
