@@ -25,7 +25,12 @@ After trackpy's frame-to-frame linking, three steps in the manner of LAP tracker
    ``merge_bridge_frames`` later. The two are joined, with which cell leaves the blob on
    which track decided by motion and appearance (:func:`bacttrack.gaps.bridge_merges`).
 
-Gap closing and merge bridging live in :mod:`bacttrack.gaps`.
+4. **Long gaps**: a cell out of focus for longer than the gap closing reaches comes back
+   as a new track. An end and a start up to ``long_gap_s`` later are joined only when
+   each is the other's clearly likeliest candidate within the cell's swimming reach
+   (:func:`bacttrack.gaps.close_long_gaps`); where cells crowd, nothing is.
+
+Gap closing, merge bridging and the long gaps live in :mod:`bacttrack.gaps`.
 """
 
 from __future__ import annotations
