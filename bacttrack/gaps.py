@@ -72,7 +72,14 @@ def _unlike(a: dict[str, float], b: dict[str, float]) -> float:
 
 
 def _seg(df: pd.DataFrame, idx: np.ndarray, fr: np.ndarray, a: int, b: int) -> pd.DataFrame:
-    return df.iloc[idx[(fr >= a) & (fr <= b)]]
+    """Rows ``idx`` (frames ``fr``) in frames a..b, less any ``_blob`` rows where three
+    others remain (a line through a blob of two cells points neither cell's way)."""
+    rows = df.iloc[idx[(fr >= a) & (fr <= b)]]
+    if "_blob" in rows:
+        clean = rows[~rows["_blob"].to_numpy(bool)]
+        if len(clean) >= 3:
+            return clean
+    return rows
 
 
 def _mismatch(p: np.ndarray, q: np.ndarray, span_s: float) -> float:
@@ -90,10 +97,20 @@ def _mismatch(p: np.ndarray, q: np.ndarray, span_s: float) -> float:
 
 
 def _end_states(df: pd.DataFrame, k: int, fps: float, *, tail: bool) -> pd.DataFrame:
-    """Per particle: end (or start) frame, fitted position and velocity, appearance."""
+    """Per particle: end (or start) frame, fitted position and velocity, appearance.
+
+    Rows flagged ``_blob`` (two cells seen as one) are left out of the fit where the
+    particle has at least two others: a blob's centre lies between the cells, so a line
+    through it points neither cell's way.
+    """
     g = df.groupby("particle", sort=True)
-    part = g.tail(k) if tail else g.head(k)
     ref = g["frame"].max() if tail else g["frame"].min()
+    if "_blob" in df:
+        clean = df[~df["_blob"].to_numpy(bool)]
+        n_clean = clean.groupby("particle").size().reindex(ref.index, fill_value=0)
+        use = df[~df["_blob"].to_numpy(bool) | (df["particle"].map(n_clean) < 2).to_numpy()]
+        g = use.groupby("particle", sort=True)
+    part = g.tail(k) if tail else g.head(k)
     t = (part["frame"].to_numpy() - ref.reindex(part["particle"]).to_numpy()) / fps
     s = pd.DataFrame(
         {
@@ -330,6 +347,7 @@ def bridge_merges(
     frame = df["frame"].to_numpy()
     xy = df[["_x", "_y"]].to_numpy(float)
     looks = {c: df[c].to_numpy(float) for c in LOOK_COLUMNS if c in df}
+    blob = df["_blob"].to_numpy(bool) if "_blob" in df else None
     f_min, f_max = int(frame.min()), int(frame.max())
     by_frame = np.argsort(frame, kind="stable")
     bounds = np.searchsorted(frame[by_frame], np.arange(f_min, f_max + 2))
@@ -369,7 +387,10 @@ def bridge_merges(
 
         def seg(p: int, lo: int, hi: int) -> np.ndarray:
             ix = rows_of[p]
-            return ix[(frame[ix] >= lo) & (frame[ix] <= hi)]
+            ix = ix[(frame[ix] >= lo) & (frame[ix] <= hi)]
+            if blob is not None and np.count_nonzero(~blob[ix]) >= 3:
+                ix = ix[~blob[ix]]
+            return ix
 
         segs = [seg(a, fa - k + 1, fa), seg(m, fa - k + 1, fa), seg(b, fb, fb + k - 1)]
         segs.append(seg(m, fb, fb + k - 1))

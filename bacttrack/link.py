@@ -109,6 +109,7 @@ def link_channel(
     fps: float,
     drift_um_s: tuple[float, float] | None = (0.0, 0.0),
     pixel_size_um: float | None = None,
+    merged_factor: float | None = None,
 ) -> pd.DataFrame:
     """Link detections into tracks.
 
@@ -125,6 +126,11 @@ def link_channel(
         Flow drift (µm/s) used for prediction when ``params.predictive``.
     pixel_size_um : float, optional
         Fills ``x_px``, ``y_px`` when the detections lack them.
+    merged_factor : float, optional
+        Detections more than this many times the median area and the median intensity
+        are taken for two cells seen as one blob, and gap closing fits no line through
+        them (the body channel: ``DetectParams.split_area_factor``). None: every
+        detection counts.
 
     Returns
     -------
@@ -147,7 +153,9 @@ def link_channel(
                 df[f"{axis}_px"] = df[f"{axis}_um"] / pixel_size_um
     t = df["frame"].to_numpy(float) / fps
     if not params.predictive:
-        return _link_in_frame(df, t, (0.0, 0.0), params.max_speed_um_s / fps, params, fps=fps)
+        return _link_in_frame(
+            df, t, (0.0, 0.0), params.max_speed_um_s / fps, params, fps=fps, merged=merged_factor
+        )
     if drift_um_s is None or not any(drift_um_s):
         # no drift given: a wide first pass measures the common motion of all objects
         # (the flow), then the narrow co-moving pass below links without swaps
@@ -155,7 +163,9 @@ def link_channel(
             df, t, (0.0, 0.0), params.max_speed_um_s / fps, params, close_gaps=False
         )
         drift_um_s = common_velocity(first, fps=fps)
-    return _link_in_frame(df, t, drift_um_s, params.max_swim_speed_um_s / fps, params, fps=fps)
+    return _link_in_frame(
+        df, t, drift_um_s, params.max_swim_speed_um_s / fps, params, fps=fps, merged=merged_factor
+    )
 
 
 def _link_in_frame(
@@ -167,6 +177,7 @@ def _link_in_frame(
     *,
     fps: float = 1.0,
     close_gaps: bool = True,
+    merged: float | None = None,
 ) -> pd.DataFrame:
     """Link in the frame moving at ``drift_um_s``; positions restored afterwards."""
     vx, vy = drift_um_s
@@ -176,6 +187,8 @@ def _link_in_frame(
     linked = _link(work, search_range, params.memory_frames)
     if close_gaps and params.gap_close_frames > 0:
         linked["_orig"] = linked["particle"]
+        if merged is not None:
+            linked["_blob"] = _blobs(linked, merged)
         if params.crossing_distance_um > 0:
             linked = cut_crossings(
                 linked,
@@ -199,7 +212,19 @@ def _link_in_frame(
                 min_frames=params.min_track_frames,
                 fps=fps,
             )
-    return _finish(linked.drop(columns=["_x", "_y"]), params.min_track_frames)
+    return _finish(
+        linked.drop(columns=["_x", "_y", "_blob"], errors="ignore"), params.min_track_frames
+    )
+
+
+def _blobs(df: pd.DataFrame, factor: float) -> np.ndarray:
+    """Rows that look like two cells in one blob: area and intensity both more than
+    ``factor`` x their medians (as :func:`bacttrack.detect.merged.merged_body_halves`)."""
+    if not {"area_px", "intensity"} <= set(df.columns) or len(df) < 20:
+        return np.zeros(len(df), dtype=bool)
+    area = df["area_px"].to_numpy(float)
+    inten = df["intensity"].to_numpy(float)
+    return (area > factor * np.nanmedian(area)) & (inten > factor * np.nanmedian(inten))
 
 
 # --------------------------------------------------------------------------- crossings

@@ -147,8 +147,16 @@ def detect_and_link(
         after_detect()
     if not link:
         return det, None, timer.seconds
-    trk = timer("link", link_channel, det, params=link_params, fps=fps, drift_um_s=drift_um_s)
     factor = getattr(detect_params, "split_area_factor", None)
+    trk = timer(
+        "link",
+        link_channel,
+        det,
+        params=link_params,
+        fps=fps,
+        drift_um_s=drift_um_s,
+        merged_factor=factor,
+    )
     if factor is not None:
         trk = timer("merge_fill", _fill_merges, det, trk, factor, link_params)
     return det, trk, timer.seconds

@@ -412,6 +412,50 @@ def test_merge_bridge_leaves_each_cell_on_its_own_side(seed):
     assert cells.groupby("truth").track_id.nunique().max() == 1
 
 
+def _passing_pair(rng, *, apart=(50, 53), sep_y_um=1.2, speed=18.0, blob_below_um=2.2):
+    """Two cells swimming past each other in opposite directions, 1.2 µm apart across,
+    seen as one blob (midpoint, summed intensity, twice the area) while their centres are
+    closer than ``blob_below_um``, except in the frames ``apart``, where the detector
+    sees them apart for a frame in the middle of the merge (as a dim pair often is)."""
+    f = np.arange(100)
+    x0 = speed * 51.5 / FPS
+    a = _path((-x0, 0.0), (speed, 0.0), f, truth=0, rng=rng, intensity=4000.0, jitter=0.02)
+    b = _path((x0, sep_y_um), (-speed, 0.0), f, truth=1, rng=rng, intensity=4000.0, jitter=0.02)
+    b["orientation_deg"] = 0.0  # a body's axis, whichever way it swims
+    sep = np.hypot(a.x_um.to_numpy() - b.x_um.to_numpy(), a.y_um.to_numpy() - b.y_um.to_numpy())
+    touch = (sep < blob_below_um) & ~np.isin(f, apart)
+    blob = a[touch].copy()
+    for col in ("x_um", "y_um", "x_px", "y_px"):
+        blob[col] = 0.5 * (a[col][touch].to_numpy() + b[col][touch].to_numpy())
+    blob["intensity"] = a.intensity[touch].to_numpy() + b.intensity[touch].to_numpy()
+    blob["area_px"] = 2 * a.area_px[touch].to_numpy()
+    blob["truth"] = -1
+    others = [_path((10.0 * k, 20.0), (0.0, 15.0), f, truth=10 + k, rng=rng) for k in range(4)]
+    return pd.concat([a[~touch], b[~touch], blob, *others])
+
+
+def test_gap_closing_fits_no_line_through_a_blob_of_two_cells():
+    """Two cells pass as one blob, seen apart for one frame in the middle of it. With
+    ``merged_factor`` the blob rows (twice the area and intensity) are left out of the
+    lines that gap closing and the merge bridge extrapolate, and each cell keeps one
+    track in all 8 scenes. Lines through the blob's midpoint point neither cell's way:
+    without it, cells change track or are broken in some of them."""
+    bad_without = 0
+    for seed in range(8):
+        d = _passing_pair(np.random.default_rng(seed))
+        trk = link_channel(d, params=LinkParams(), fps=FPS, merged_factor=1.4)
+        cells = trk[trk.truth.isin([0, 1])]
+        assert cells.groupby("track_id").truth.nunique().max() == 1, seed
+        assert cells.groupby("truth").track_id.nunique().max() == 1, seed
+        plain = link_channel(d, params=LinkParams(), fps=FPS)
+        cells = plain[plain.truth.isin([0, 1])]
+        bad_without += int(
+            cells.groupby("track_id").truth.nunique().max() > 1
+            or cells.groupby("truth").track_id.nunique().max() > 1
+        )
+    assert bad_without >= 3  # the trap is real
+
+
 def test_unrelated_start_beside_a_track_is_not_bridged():
     """A cell's track ends beside a passing track and 20 frames later a cell 4 x brighter,
     swimming the other way, starts beside it: not the same cell, not joined."""

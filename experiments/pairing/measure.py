@@ -145,7 +145,8 @@ def analyse_tables(data: dict, params: PipelineParams, *, baseline: bool = False
         factor=params.detect_green.split_length_factor,
         pixel_size_um=data["pixel_size_um"],
     )
-    tr = link_mod.link_channel(data["red"], params=params.link, fps=fps, drift_um_s=dv)
+    kw = {} if baseline else {"merged_factor": params.detect_red.split_area_factor}
+    tr = link_mod.link_channel(data["red"], params=params.link, fps=fps, drift_um_s=dv, **kw)
     if not baseline:
         halves = merged_body_halves(data["red"], factor=params.detect_red.split_area_factor)
         tr = fill_merged_bodies(tr, halves, min_frames=params.link.min_track_frames)
