@@ -147,16 +147,9 @@ def detect_and_link(
         after_detect()
     if not link:
         return det, None, timer.seconds
-    factor = getattr(detect_params, "split_area_factor", None)
-    trk = timer(
-        "link",
-        link_channel,
-        det,
-        params=link_params,
-        fps=fps,
-        drift_um_s=drift_um_s,
-        merged_factor=factor,
-    )
+    factor = getattr(detect_params, "split_area_factor", None)  # the body channel's
+    kw = {"params": link_params, "fps": fps, "drift_um_s": drift_um_s, "merged_factor": factor}
+    trk = timer("link", link_channel, det, **kw)
     if factor is not None:
         trk = timer("merge_fill", _fill_merges, det, trk, factor, link_params)
     return det, trk, timer.seconds
