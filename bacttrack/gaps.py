@@ -269,9 +269,15 @@ def _close_gaps(
         for i, j in zip(r, q, strict=True):
             if mat[i, j] > 0:
                 joins[int(rb[ub[j]])] = int(ra[ua[i]])
-    # follow chains a <- b <- c back to their first track
-    root = {}
-    for b in sorted(joins, key=lambda p: starts.loc[p, "frame"]):
+    return _apply_joins(linked, joins, starts["frame"])
+
+
+def _apply_joins(linked: pd.DataFrame, joins: dict[int, int], start_frame: pd.Series):
+    """``linked`` with each start particle ``b`` relabelled as the end ``joins[b]`` it was
+    joined to, chains ``a <- b <- c`` followed back to their first track
+    (``start_frame``: each particle's first frame)."""
+    root: dict[int, int] = {}
+    for b in sorted(joins, key=lambda p: start_frame.loc[p]):
         a = joins[b]
         root[b] = root.get(a, a)
     part = linked["particle"].to_numpy()
@@ -576,11 +582,4 @@ def close_long_gaps(
     if not len(ie):
         return linked
     new, old = starts.index.to_numpy()[js].tolist(), ends.index.to_numpy()[ie].tolist()
-    joins = dict(zip(new, old, strict=True))
-    root: dict[int, int] = {}
-    for b in sorted(joins, key=lambda p: first.loc[p, "frame"]):
-        a = joins[b]
-        root[b] = root.get(a, a)
-    part = linked["particle"].to_numpy()
-    mapped = pd.Series(part).map(root).fillna(pd.Series(part)).to_numpy(np.int64)
-    return linked.assign(particle=mapped)
+    return _apply_joins(linked, dict(zip(new, old, strict=True)), first["frame"])
