@@ -40,6 +40,24 @@ def test_conditions_span_the_paper_range():
     assert condition_spec("fps_200", quick=True).n_frames == 120
 
 
+def test_pixel_size_conditions_keep_the_field_in_micrometres():
+    """40x to 100x objectives on 6.5 µm pixels: the same 55 µm field and crowding, drawn
+    with more or fewer pixels, so nothing tuned in pixels passes unseen."""
+    base = condition_spec("baseline")
+    field = base.shape[0] * base.pixel_size_um
+    sizes = {condition_spec(n).pixel_size_um for n in CONDITIONS}
+    assert min(sizes) <= 0.065 and max(sizes) >= 0.16
+    for name in ("px_0.065", "px_0.1625"):
+        for quick in (False, True):
+            spec, ref = condition_spec(name, quick=quick), condition_spec("baseline", quick=quick)
+            assert spec.shape[0] % 8 == 0
+            assert spec.shape[0] * spec.pixel_size_um == pytest.approx(
+                ref.shape[0] * ref.pixel_size_um, abs=1.0
+            )
+            assert spec.density == ref.density
+    assert condition_spec("px_0.065").shape[0] * 0.065 == pytest.approx(field, abs=1.0)
+
+
 def test_runs_are_scored_from_a_tenth_of_a_second():
     assert [evaluate.scored_run_frames(f) for f in (50.0, 100.0, 200.0)] == [5, 10, 20]
     assert evaluate.scored_run_frames(10.0) == 2  # a run needs two frames to be one

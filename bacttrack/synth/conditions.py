@@ -135,6 +135,16 @@ CONDITIONS: dict[str, Condition] = {
             scene={"fps": 200.0},
         ),
         Condition(
+            "px_0.065",
+            "the baseline imaged at 0.065 µm/px (100x on 6.5 µm pixels), the same 55 µm field",
+            scene={"pixel_size_um": 0.065},
+        ),
+        Condition(
+            "px_0.1625",
+            "the baseline imaged at 0.1625 µm/px (40x on 6.5 µm pixels), the same 55 µm field",
+            scene={"pixel_size_um": 0.1625},
+        ),
+        Condition(
             "hot_pixels_uneven",
             "200 hot pixels per 512² channel and 50 % uneven illumination",
             scene={"hot_pixels": 200, "illumination_gradient": 0.5},
@@ -167,6 +177,11 @@ def condition_spec(name: str, *, quick: bool = False, **overrides: Any) -> Scene
     # the sizes are at the paper's 100 frames/s: another rate keeps the duration
     fps = overrides.get("fps", cond.scene.get("fps", DEFAULT_FPS))
     size["n_frames"] = max(int(round(size["n_frames"] * fps / DEFAULT_FPS)), 2)
+    # another pixel size keeps the field: the same µm, more or fewer pixels (multiples of 8)
+    px = overrides.get("pixel_size_um", cond.scene.get("pixel_size_um", DEFAULT_PIXEL_SIZE_UM))
+    if px != DEFAULT_PIXEL_SIZE_UM:
+        k = DEFAULT_PIXEL_SIZE_UM / px
+        size["shape"] = tuple(max(8, int(round(n * k / 8.0)) * 8) for n in size["shape"])
     size.update({k: overrides.pop(k) for k in ("shape", "n_frames") if k in overrides})
     spec = SceneSpec.from_kwargs(None, **size)
     area_ratio = (spec.shape[0] * spec.shape[1] * spec.pixel_size_um**2) / _FIELD_512_UM2
