@@ -480,8 +480,8 @@ LONG_GAP_LAG_FRAMES = 5
 # an end or a start this close (µm) to the outermost detections may be a cell leaving or
 # entering the field: never joined over a long gap
 LONG_GAP_EDGE_UM = 1.5
-
-
+# a long-gap join must score this many times the next best reading of its end and of its
+# start (1: the best wins, however close the runner-up; two cells lost together then swap)
 LONG_GAP_RATIO = 4.0
 
 
@@ -522,11 +522,12 @@ def close_long_gaps(
     A cell that swims out of focus for longer than gap closing reaches (a dim cell, a
     cell drifting in z) comes back as a new track. Over ``min_gap_frames`` to
     ``max_gap_frames`` frames a cell swimming at ``v`` lies within ``base_um + v x gap``
-    of where it was lost, ``v`` the larger of the two tracks' median swimming speeds. The
-    end and the start are joined only when each is the other's only candidate: no other
-    end could have become that start, and no other start that end. Where cells crowd, the
-    reach holds several and nothing is joined; a cell's track is then broken, never
-    swapped. Ends and starts by the field's border (a cell leaving or entering) and
+    of where it was lost, ``v`` the larger of the two tracks' median swimming speeds. A
+    start in that disc scores ``exp(-2 (d / reach)^2) / reach^2``; the end and the start
+    are joined only when that score is :data:`LONG_GAP_RATIO` x the next best reading of
+    the end (its other starts) and of the start (its other ends). Where cells crowd, the
+    reach holds several alike and nothing is joined; a cell's track is then broken,
+    never swapped. Ends and starts by the field's border (a cell leaving or entering) and
     tracks shorter than ``min_frames`` take no part.
 
     ``linked``: trackpy's output with ``particle``, ``frame``, co-moving ``_x``, ``_y``

@@ -219,7 +219,9 @@ def _link_in_frame(
 
 def _blobs(df: pd.DataFrame, factor: float) -> np.ndarray:
     """Rows that look like two cells in one blob: area and intensity both more than
-    ``factor`` x their medians (as :func:`bacttrack.detect.merged.merged_body_halves`)."""
+    ``factor`` x their medians over every detection (the test of
+    :func:`bacttrack.detect.merged.merged_body_halves`, which takes the medians of the
+    single bodies only: 1-2 % more blobs, e.g. 639 against 627 in dense_60, seed 0)."""
     if not {"area_px", "intensity"} <= set(df.columns) or len(df) < 20:
         return np.zeros(len(df), dtype=bool)
     area = df["area_px"].to_numpy(float)

@@ -391,9 +391,9 @@ class LinkParams(_Params):
     # detection (a cell out of focus) may be joined over gaps up to this long
     dim_gap_frames: int = 15
     dim_intensity_fraction: float = 0.6
-    # a track end and a later start up to this long after (s) are joined when each is the
-    # other's only candidate within the cell's swimming reach (a cell out of focus for
-    # longer than the gap closing reaches); 0 disables
+    # a track end and a later start up to this long after (s) are joined when the join is
+    # clearly the likeliest reading of both within the cell's swimming reach (a cell out
+    # of focus for longer than the gap closing reaches; gaps.close_long_gaps); 0 disables
     long_gap_s: float = 1.0
 
     def validate(self) -> None:
