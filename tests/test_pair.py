@@ -473,6 +473,33 @@ def test_a_coin_flip_between_two_cells_is_bridged_with_each_cells_own_p():
     assert (took["green_track_id"] == 99).sum() == 10
 
 
+def test_ambiguity_ratio_leaves_a_bundle_beside_another_body_unpaired():
+    """``ambiguity_ratio`` (off by default): a swimmer's bundle that passes 0.8 µm from a
+    bundle-less neighbour's body (under 0.4 x its own |P| of 2.9 µm) is left unpaired in
+    those frames and not carried; everywhere else, and with the test off, it pairs."""
+    rng = np.random.default_rng(5)
+    frame, body, bundle = cell_tracks((0.0, 0.0), (25.0, 0.0), (2.9, 0.0), 90, rng=rng)
+    red, green = tables([(0, 10, frame, body, bundle)])
+    # the neighbour sits 0.8 µm beside the bundle for frames 40-49, far from it otherwise
+    near = (frame >= 40) & (frame <= 49)
+    other = bundle + np.where(near[:, None], [0.0, 0.8], [0.0, 12.0])
+    red = pd.concat(
+        [
+            red,
+            pd.DataFrame({"track_id": 1, "frame": frame, "x_um": other[:, 0], "y_um": other[:, 1]}),
+        ],
+        ignore_index=True,
+    ).sort_values(["frame", "track_id"], ignore_index=True)
+    off = pair_tracks(red, green, params=PARAMS)
+    on = pair_tracks(red, green, params=PARAMS.replace(ambiguity_ratio=0.4))
+    c_off, c_on = off[off.cell_id == 0], on[on.cell_id == 0]
+    assert c_off["flag_x_um"].notna().all()
+    during = c_on.frame.between(40, 49)
+    assert c_on.loc[during, "flag_x_um"].isna().all()  # held: neither paired nor carried
+    assert c_on.loc[~during, "green_track_id"].notna().all()
+    assert on.loc[on.cell_id == 1, "green_track_id"].isna().all()
+
+
 # --------------------------------------------------------------------------- carry
 
 
