@@ -36,7 +36,12 @@ __all__ = ["DURATION_FIELDS", "describe_scaled", "for_frame_rate"]
 #: section -> {field: smallest value it is scaled to}
 DURATION_FIELDS: dict[str, dict[str, int]] = {
     "link": {"gap_close_frames": 1, "merge_bridge_frames": 1, "dim_gap_frames": 1},
-    "pair": {"fill_gap_frames": 1, "carry_gap_frames": 1, "body_gap_frames": 1},
+    "pair": {
+        "fill_gap_frames": 1,
+        "carry_gap_frames": 1,
+        "body_gap_frames": 1,
+        "motion_lag_frames": 1,
+    },
     "drift": {"step_frames": 1},
     "modes": {"velocity_window_frames": 3, "brief_reversal_frames": 1},
     "runs": {

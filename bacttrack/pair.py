@@ -19,6 +19,12 @@ or defocused cell), whose measured orientation means nothing. The bundle's own l
 (green ``orientation_deg``) adds a second, independent cue: a push or pull helix is
 coaxial with its body, so its axis points back along P, while a neighbour's bundle beside
 the body points anywhere (``bundle_axis_*``; it holds for a round merged body too).
+A third cue is over time: a cell's own bundle moves with its body, so P changes little
+over ``motion_lag_frames`` along the body track and the bundle track, while a
+neighbour's bundle beside the body moves with the neighbour (``motion_weight``,
+:func:`bacttrack.pair_motion.co_motion_ll`). It is what tells a cell's bundle from a
+neighbour's at the same distance where the body gives no axis (round, defocused) or the
+field is crowded.
 
 0. **Merged bundles split.** A bundle detection more than ``split_merged_ratio`` times
    its track's running median intensity is two bundles seen as one blob; it is replaced
@@ -93,6 +99,7 @@ from .pair_merges import (
     parent_ids,
     split_merged_bundles,
 )
+from .pair_motion import co_motion_ll
 from .params import PairParams
 
 __all__ = [
@@ -283,6 +290,10 @@ def _candidates(red: pd.DataFrame, green: pd.DataFrame, params: PairParams) -> _
         on_axis = ~known | (off <= 2.0 * sig)
     if params.bundle_axis_weight > 0 and "orientation_deg" in green.columns and len(ri):
         geo = geo + _bundle_axis_ll(red, green, ri, gj, d, params)
+    if params.motion_weight > 0 and len(ri):
+        geo = geo + params.motion_weight * co_motion_ll(
+            red, green, ri, gj, d, lag=params.motion_lag_frames
+        )
     geo = geo - np.log(rho)
     deg_r = np.bincount(ri, minlength=len(red))
     deg_g = np.bincount(gj, minlength=len(green))

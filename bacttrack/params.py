@@ -443,6 +443,11 @@ class PairParams(_Params):
     bundle_axis_weight: float = 0.8
     bundle_axis_full_aspect: float = 3.0
     min_log_ratio: float = 0.0  # a pair needs a log-likelihood ratio above this
+    # co-motion: a cell's own bundle moves with its body, so P changes little over
+    # motion_lag_frames along both tracks, while a neighbour's bundle beside the body moves
+    # with the neighbour (bacttrack.pair_motion); weight of that log ratio, 0 disables
+    motion_weight: float = 1.0
+    motion_lag_frames: int = 5
     # each cell's own |P| (its bundle length is its own): weight of the normal density of
     # its first-pass attached pairs' |P| mixed into the recording's prior (0 disables),
     # and the pairs a body track needs for it
@@ -551,6 +556,8 @@ class PairParams(_Params):
         _check(self.track_window_frames >= 1, "track_window_frames", "must be >= 1")
         _check(self.track_weight >= 0, "track_weight", "must be >= 0 (0 disables)")
         _check(self.track_passes >= 1, "track_passes", "must be >= 1")
+        _check(self.motion_weight >= 0, "motion_weight", "must be >= 0 (0 disables)")
+        _check(self.motion_lag_frames >= 1, "motion_lag_frames", "must be >= 1")
         _check(self.ambiguity_margin >= 0, "ambiguity_margin", "must be >= 0")
         _check(self.min_cooccurrence_frames >= 1, "min_cooccurrence_frames", "must be >= 1")
         _check(
