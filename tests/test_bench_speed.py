@@ -70,6 +70,16 @@ def test_spawn_reports_the_childs_own_peak_rss():
         bs.spawn([sys.executable, "-c", "raise SystemExit(3)"])
 
 
+def test_spawn_does_not_report_the_parents_memory_as_the_childs():
+    # with vfork the child's ru_maxrss starts at the parent's high-water mark
+    held = np.ones(400 * 2**20 // 8)
+    code = "import time; time.sleep(0.2)"
+    res = bs.spawn([sys.executable, "-c", code])
+    assert held.sum() > 0
+    assert res["peak_rss_mb"] < 200
+    assert res["peak_tree_rss_mb"] < 200
+
+
 def test_results_name_sits_beside_the_suite_file():
     assert bs.results_name("0.2.0") == "0.2.0-speed.json"
     assert bs.results_name("0.2.0", quick=True) == "0.2.0-speed-quick.json"
