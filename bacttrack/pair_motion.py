@@ -34,7 +34,9 @@ FLOOR_LL = -0.7
 
 
 def swim_step_um(red: pd.DataFrame, lag: int) -> float:
-    """Median displacement (µm) of the body tracks over ``lag`` frames."""
+    """Median displacement (µm) of the body tracks over ``lag`` frames, less the median
+    displacement of them all: a flow carries a cell and its neighbours alike, so only
+    the swimming moves one's bundle against the other's body."""
     r = red.sort_values(["track_id", "frame"], kind="stable")
     tid, fr = r["track_id"].to_numpy(), r["frame"].to_numpy()
     xy = r[["x_um", "y_um"]].to_numpy(float)
@@ -43,7 +45,8 @@ def swim_step_um(red: pd.DataFrame, lag: int) -> float:
     same = (tid[lag:] == tid[:-lag]) & (fr[lag:] - fr[:-lag] == lag)
     if not same.any():
         return 0.0
-    return float(np.median(np.hypot(*(xy[lag:] - xy[:-lag])[same].T)))
+    step = (xy[lag:] - xy[:-lag])[same]
+    return float(np.median(np.hypot(*(step - np.median(step, axis=0)).T)))
 
 
 def _lookup(track: np.ndarray, frame: np.ndarray, q_track: np.ndarray, q_frame: np.ndarray):
