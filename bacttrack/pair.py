@@ -292,7 +292,7 @@ def _candidates(red: pd.DataFrame, green: pd.DataFrame, params: PairParams) -> _
         geo = geo + _bundle_axis_ll(red, green, ri, gj, d, params)
     if params.motion_weight > 0 and len(ri):
         geo = geo + params.motion_weight * co_motion_ll(
-            red, green, ri, gj, d, lag=params.motion_lag_frames
+            red, green, ri, gj, d, lag=params.motion_lag_frames, radius_um=radius
         )
     geo = geo - np.log(rho)
     deg_r = np.bincount(ri, minlength=len(red))

@@ -33,20 +33,31 @@ OUTLIER_SHARE = 0.2
 FLOOR_LL = -0.7
 
 
-def swim_step_um(red: pd.DataFrame, lag: int) -> float:
-    """Median displacement (µm) of the body tracks over ``lag`` frames, less the median
-    displacement of them all: a flow carries a cell and its neighbours alike, so only
-    the swimming moves one's bundle against the other's body."""
-    r = red.sort_values(["track_id", "frame"], kind="stable")
-    tid, fr = r["track_id"].to_numpy(), r["frame"].to_numpy()
+def swim_step_um(red: pd.DataFrame, lag: int, *, radius_um: float = 7.2) -> float:
+    """Spread (µm, per axis) of how two bodies within ``radius_um`` of each other move
+    against each other over ``lag`` frames: the median change of their separation / 1.18
+    (a 2-D normal of sigma s has median 1.18 s). A neighbour's bundle moves like the
+    neighbour, so this is how far it moves against a body; a flow that carries both
+    alike, or a shear, enters only as far as it separates neighbours."""
+    from scipy.spatial import cKDTree
+
+    r = red.sort_values(["frame", "track_id"], kind="stable")
+    fr = r["frame"].to_numpy()
+    if not len(r):
+        return 0.0
+    later = _lookup(r["track_id"].to_numpy(), fr, r["track_id"].to_numpy(), fr + lag)
+    ok = later >= 0
     xy = r[["x_um", "y_um"]].to_numpy(float)
-    if len(r) <= lag:
+    pts = np.column_stack([xy[ok], fr[ok] * (10.0 * radius_um)])
+    if len(pts) < 2:
         return 0.0
-    same = (tid[lag:] == tid[:-lag]) & (fr[lag:] - fr[:-lag] == lag)
-    if not same.any():
+    pairs = cKDTree(pts).query_pairs(radius_um, output_type="ndarray")
+    if not len(pairs):
         return 0.0
-    step = (xy[lag:] - xy[:-lag])[same]
-    return float(np.median(np.hypot(*(step - np.median(step, axis=0)).T)))
+    idx, nxt = np.flatnonzero(ok), later[ok]
+    i, j = pairs[:, 0], pairs[:, 1]
+    change = (xy[nxt[i]] - xy[nxt[j]]) - (xy[idx[i]] - xy[idx[j]])
+    return float(np.median(np.hypot(*change.T)) / 1.18)
 
 
 def _lookup(track: np.ndarray, frame: np.ndarray, q_track: np.ndarray, q_frame: np.ndarray):
@@ -71,17 +82,19 @@ def co_motion_ll(
     d: np.ndarray,
     *,
     lag: int,
+    radius_um: float = 7.2,
 ) -> np.ndarray:
     """Log-likelihood ratio of each candidate's P staying put over ``lag`` frames.
 
     For candidate (body row ``ri``, bundle row ``gj``) of frame f, P is compared with P of
     the same body track and the same bundle track at f - lag and f + lag, where both are
-    there (``d``: the candidates' |P|). Each change dP is scored under "own" (normal of
+    there (``d``: the candidates' |P|; ``radius_um``: the search radius, within which
+    neighbours are taken for the neighbour model). Each change dP is scored under "own" (normal of
     :data:`OWN_SIGMA_UM` and :data:`OWN_TURN_RAD` x |P| per axis, mixed with
-    :data:`OUTLIER_SHARE` of the neighbour model) against "a neighbour's" (normal of the
-    recording's swimming step over the lag per axis, at least 2 x the own spread, so that
-    a field of slow cells gets no evidence either way); the two sides are averaged. A
-    candidate with neither side gets 0.
+    :data:`OUTLIER_SHARE` of the neighbour model) against "a neighbour's" (normal of how far
+    neighbouring bodies move against each other over the lag, :func:`swim_step_um`, at
+    least 2 x the own spread, so that a field of slow cells gets no evidence either way);
+    the two sides are averaged. A candidate with neither side gets 0.
 
     Returns one value per candidate, at least :data:`FLOOR_LL`.
     """
@@ -90,7 +103,7 @@ def co_motion_ll(
     if n == 0 or lag < 1:
         return out
     s_own = np.hypot(OWN_SIGMA_UM, OWN_TURN_RAD * np.asarray(d, float))
-    s_rand = np.maximum(swim_step_um(red, lag), 2.0 * s_own)
+    s_rand = np.maximum(swim_step_um(red, lag, radius_um=radius_um), 2.0 * s_own)
     rt, rf = red["track_id"].to_numpy(), red["frame"].to_numpy()
     gt, gf = green["track_id"].to_numpy(), green["frame"].to_numpy()
     rxy, gxy = red[["x_um", "y_um"]].to_numpy(float), green[["x_um", "y_um"]].to_numpy(float)

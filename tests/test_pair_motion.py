@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from bacttrack.pair import pair_tracks
 from bacttrack.pair_motion import FLOOR_LL, co_motion_ll, swim_step_um
@@ -21,9 +22,10 @@ def track(track_id, start, velocity, n, *, rng, noise=0.05, first=0):
 
 def test_own_bundle_gains_a_neighbours_loses_and_a_lone_frame_gets_nothing():
     rng = np.random.default_rng(3)
-    # the cell, then far-off swimmers heading every way (they set the swimming step)
+    # the cell, then a far-off group of swimmers heading every way: how they move against
+    # each other sets the neighbour model
     far = [
-        track(i, (50.0 * i, 50.0), (25.0 * np.cos(i), 25.0 * np.sin(i)), 60, rng=rng)
+        track(i, (50.0 + 2.0 * i, 50.0), (25.0 * np.cos(i), 25.0 * np.sin(i)), 60, rng=rng)
         for i in range(1, 8)
     ]
     red = pd.concat([track(0, (0.0, 0.0), (25.0, 0.0), 60, rng=rng), *far], ignore_index=True)
@@ -46,15 +48,15 @@ def test_own_bundle_gains_a_neighbours_loses_and_a_lone_frame_gets_nothing():
     # slow cells: the neighbour model is as narrow as the own one allows, little evidence
     still = track(0, (0.0, 0.0), (0.0, 0.0), 60, rng=rng, noise=0.0)
     assert swim_step_um(still, 5) == 0.0
-    # a flow carries every cell alike: the step is the swimming's alone
+    # a flow carries every cell alike: only the swimming moves neighbours apart
     swim = [
         track(i, (0.0, 5.0 * i), (20.0 * np.cos(i), 20.0 * np.sin(i)), 60, rng=rng, noise=0.0)
         for i in range(9)
     ]
     swim = pd.concat(swim, ignore_index=True)
     drift = swim.assign(x_um=swim["x_um"] + 100.0 * swim["frame"] / FPS)
-    assert 0.5 < swim_step_um(swim, 5) < 1.5  # 20 µm/s x 50 ms = 1 µm
-    assert abs(swim_step_um(drift, 5) - swim_step_um(swim, 5)) < 0.3
+    assert 0.5 < swim_step_um(swim, 5) < 1.5  # 20 µm/s x 50 ms = 1 µm each
+    assert swim_step_um(drift, 5) == pytest.approx(swim_step_um(swim, 5))
 
 
 def test_a_round_body_keeps_its_bundle_against_one_circling_at_the_same_distance():
