@@ -99,7 +99,7 @@ from .pair_merges import (
     parent_ids,
     split_merged_bundles,
 )
-from .pair_motion import co_motion_ll
+from .pair_motion import co_motion_ll, swim_step_um
 from .params import PairParams
 
 __all__ = [
@@ -257,7 +257,9 @@ class _Candidates:
     unambiguous: np.ndarray  # one candidate on each side, on the body axis
 
 
-def _candidates(red: pd.DataFrame, green: pd.DataFrame, params: PairParams) -> _Candidates:
+def _candidates(
+    red: pd.DataFrame, green: pd.DataFrame, params: PairParams, *, neighbour_um: float = 0.0
+) -> _Candidates:
     radius = params.search_radius_um
     sep = 2.0 * radius + 1.0
     r3 = np.column_stack([red["x_um"], red["y_um"], red["frame"] * sep])
@@ -292,7 +294,7 @@ def _candidates(red: pd.DataFrame, green: pd.DataFrame, params: PairParams) -> _
         geo = geo + _bundle_axis_ll(red, green, ri, gj, d, params)
     if params.motion_weight > 0 and len(ri):
         geo = geo + params.motion_weight * co_motion_ll(
-            red, green, ri, gj, d, lag=params.motion_lag_frames, radius_um=radius
+            red, green, ri, gj, d, lag=params.motion_lag_frames, neighbour_um=neighbour_um
         )
     geo = geo - np.log(rho)
     deg_r = np.bincount(ri, minlength=len(red))
@@ -610,8 +612,13 @@ def _pair_once(
     gsel = np.full(n, -1, dtype=np.int64)
     amb = np.zeros(n, dtype=bool)
     prior = default_prior(params)
+    neighbour_um = float("nan")
+    if params.motion_weight > 0:
+        neighbour_um = swim_step_um(
+            red, params.motion_lag_frames, radius_um=params.search_radius_um
+        )
     if len(green):
-        cand = _candidates(red, green, params)
+        cand = _candidates(red, green, params, neighbour_um=neighbour_um)
         prior = measure_prior(cand.d[cand.unambiguous], params)
         ll = cand.geo + prior.logpdf(cand.d)
         chosen = assign(cand, ll, min_log_ratio=params.min_log_ratio)
@@ -704,6 +711,6 @@ def _pair_once(
             held=held,
         )
     out = parent_ids(out, first_half_id)[PAIRED_COLUMNS]
-    return out, _info(
-        prior, n, out["flag_x_um"].notna().to_numpy(), out["pair_ambiguous"].to_numpy()
-    )
+    info = _info(prior, n, out["flag_x_um"].notna().to_numpy(), out["pair_ambiguous"].to_numpy())
+    info["neighbour_step_um"] = neighbour_um
+    return out, info

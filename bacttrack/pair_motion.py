@@ -82,14 +82,14 @@ def co_motion_ll(
     d: np.ndarray,
     *,
     lag: int,
-    radius_um: float = 7.2,
+    neighbour_um: float,
 ) -> np.ndarray:
     """Log-likelihood ratio of each candidate's P staying put over ``lag`` frames.
 
     For candidate (body row ``ri``, bundle row ``gj``) of frame f, P is compared with P of
     the same body track and the same bundle track at f - lag and f + lag, where both are
-    there (``d``: the candidates' |P|; ``radius_um``: the search radius, within which
-    neighbours are taken for the neighbour model). Each change dP is scored under "own" (normal of
+    there (``d``: the candidates' |P|; ``neighbour_um``: :func:`swim_step_um` of the
+    recording, the neighbour model's spread). Each change dP is scored under "own" (normal of
     :data:`OWN_SIGMA_UM` and :data:`OWN_TURN_RAD` x |P| per axis, mixed with
     :data:`OUTLIER_SHARE` of the neighbour model) against "a neighbour's" (normal of how far
     neighbouring bodies move against each other over the lag, :func:`swim_step_um`, at
@@ -103,7 +103,7 @@ def co_motion_ll(
     if n == 0 or lag < 1:
         return out
     s_own = np.hypot(OWN_SIGMA_UM, OWN_TURN_RAD * np.asarray(d, float))
-    s_rand = np.maximum(swim_step_um(red, lag, radius_um=radius_um), 2.0 * s_own)
+    s_rand = np.maximum(np.nan_to_num(neighbour_um), 2.0 * s_own)
     rt, rf = red["track_id"].to_numpy(), red["frame"].to_numpy()
     gt, gf = green["track_id"].to_numpy(), green["frame"].to_numpy()
     rxy, gxy = red[["x_um", "y_um"]].to_numpy(float), green[["x_um", "y_um"]].to_numpy(float)

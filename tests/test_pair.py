@@ -321,6 +321,10 @@ def test_prior_measured_on_unambiguous_pairs():
     assert q["q05"] > 2.6 and q["q95"] < 4.0
     assert info["paired_fraction"] == 1.0
     assert not out["pair_ambiguous"].any()
+    # the bodies lie 15 µm apart, beyond the search radius: no neighbours to measure
+    assert info["neighbour_step_um"] == 0.0
+    _, off = pair_tracks(red, green, params=PARAMS.replace(motion_weight=0.0), return_info=True)
+    assert np.isnan(off["neighbour_step_um"])
 
 
 def test_prior_decides_between_two_bundles_on_the_axis():

@@ -37,13 +37,16 @@ def test_own_bundle_gains_a_neighbours_loses_and_a_lone_frame_gets_nothing():
     ri = np.array([f, f])
     gj = np.array([f, 60 + f])
     d = np.hypot(*(green[["x_um", "y_um"]].to_numpy()[gj] - red[["x_um", "y_um"]].to_numpy()[ri]).T)
-    ll = co_motion_ll(red, green, ri, gj, d, lag=5)
+    step = swim_step_um(red, 5)
+    ll = co_motion_ll(red, green, ri, gj, d, lag=5, neighbour_um=step)
     assert ll[0] > 1.0  # P steady: the cell's own
     assert FLOOR_LL <= ll[1] < -0.5  # P swept by 1.25 µm in 5 frames
     assert ll[0] - ll[1] > 2.0
     # frame 0 has no earlier rows and the bundle track no later ones here: no evidence
     short = green[green.frame < 3]
-    ll0 = co_motion_ll(red, short, np.array([0]), np.array([0]), np.array([2.9]), lag=5)
+    ll0 = co_motion_ll(
+        red, short, np.array([0]), np.array([0]), np.array([2.9]), lag=5, neighbour_um=step
+    )
     assert ll0[0] == 0.0
     # slow cells: the neighbour model is as narrow as the own one allows, little evidence
     still = track(0, (0.0, 0.0), (0.0, 0.0), 60, rng=rng, noise=0.0)
