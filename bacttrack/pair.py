@@ -613,7 +613,7 @@ def _pair_once(
     amb = np.zeros(n, dtype=bool)
     prior = default_prior(params)
     neighbour_um = float("nan")
-    if params.motion_weight > 0:
+    if params.motion_weight > 0 and len(green):
         neighbour_um = swim_step_um(
             red, params.motion_lag_frames, radius_um=params.search_radius_um
         )

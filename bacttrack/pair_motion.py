@@ -41,13 +41,12 @@ def swim_step_um(red: pd.DataFrame, lag: int, *, radius_um: float = 7.2) -> floa
     alike, or a shear, enters only as far as it separates neighbours."""
     from scipy.spatial import cKDTree
 
-    r = red.sort_values(["frame", "track_id"], kind="stable")
-    fr = r["frame"].to_numpy()
-    if not len(r):
+    fr, tid = red["frame"].to_numpy(), red["track_id"].to_numpy()
+    if not len(red):
         return 0.0
-    later = _lookup(r["track_id"].to_numpy(), fr, r["track_id"].to_numpy(), fr + lag)
+    later = _lookup(tid, fr, tid, fr + lag)
     ok = later >= 0
-    xy = r[["x_um", "y_um"]].to_numpy(float)
+    xy = red[["x_um", "y_um"]].to_numpy(float)
     pts = np.column_stack([xy[ok], fr[ok] * (10.0 * radius_um)])
     if len(pts) < 2:
         return 0.0

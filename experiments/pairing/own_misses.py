@@ -30,6 +30,7 @@ import numpy as np
 import pandas as pd
 from scipy.spatial import cKDTree
 
+from bacttrack._io import output_files
 from bacttrack.evaluate import _matched_frames
 
 CLOSE_UM = 1.0
@@ -96,7 +97,9 @@ def main(keep: str, names: list[str]) -> None:
                 f"far: {np.mean(far['body_sep_um'] < 1.2):.0%} with the bodies within 1.2 µm, "
                 f"{far['carried'].mean():.0%} carried"
             )
-    allm.to_csv(folder / "own_misses.csv", index=False)
+    # never over a file bacttrack did not write (the folder's registry)
+    with output_files([folder / "own_misses.csv"]) as (tmp,):
+        allm.to_csv(tmp, index=False)
 
 
 if __name__ == "__main__":
