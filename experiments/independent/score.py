@@ -1,0 +1,138 @@
+"""Score bacttrack on scenes drawn by ``draw_scene.py`` (not by ``bacttrack.synth``).
+
+Usage::
+
+    python experiments/independent/score.py --out /tmp/indep/scores.json \\
+        --scene baseline:20:0 --scene dense:60:0 [--frames 200] [--size 512] [--keep DIR]
+
+Each ``--scene NAME:CELLS:SEED[:VX:VY]`` is drawn (cached under ``--work``), analysed with
+the default parameters (``bacttrack.pipeline.analyse``, the flow given as the drift, as the
+validation suite does) and scored with the suite's own figures
+(``bacttrack.evaluate.score_analysis``). The JSON holds every figure per scene; the table
+printed beside it shows the ones issue 21 sets targets for.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+VISIBLE_INSET_UM = 1.0
+FIGURES = (
+    ("recall", "body_recall"),
+    ("paired", "paired_fraction"),
+    ("own", "own_bundle"),
+    ("frame", "frame_accuracy"),
+    ("run", "run_accuracy"),
+    ("id/1k", "identity_per_1000"),
+    ("share", "run_share_max_diff_pp"),
+)
+
+
+def draw(name: str, cells: int, seed: int, flow, *, frames: int, size: int, work: Path) -> Path:
+    """The scene's folder (drawn once, then reused)."""
+    from draw_scene import draw_scene, write_scene
+
+    d = work / f"{name}_c{cells}_s{seed}_f{frames}_{size}"
+    if not (d / "truth_frames.csv").exists():
+        stack, truth = draw_scene(
+            n_cells=cells, n_frames=frames, shape=(size, size), seed=seed, flow_um_s=flow
+        )
+        write_scene(d, stack, truth)
+    return d
+
+
+def score(d: Path, flow, keep: Path | None, overrides: dict | None = None) -> dict:
+    from bacttrack.drift import Drift
+    from bacttrack.evaluate import score_analysis, scored_run_frames
+    from bacttrack.params import PipelineParams
+    from bacttrack.pipeline import analyse, open_input
+
+    truth = pd.read_csv(d / "truth_frames.csv")
+    params = PipelineParams().merged(overrides) if overrides else PipelineParams()
+    rec = open_input(d / "scene.tif", params=params.stack)
+    ny, nx = rec.red.shape[1:]
+    field = ((ny - 1) * rec.pixel_size_um, (nx - 1) * rec.pixel_size_um)
+    # the suite's convention (bacttrack.synth SceneSpec.visible_inset_um): a body whose
+    # centre lies within 1 µm of the border is half cut off and counts as out of view
+    inside = truth["x_um"].between(VISIBLE_INSET_UM, field[1] - VISIBLE_INSET_UM) & truth[
+        "y_um"
+    ].between(VISIBLE_INSET_UM, field[0] - VISIBLE_INSET_UM)
+    truth["visible"] = truth["visible"].astype(bool) & inside
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = analyse(
+            rec,
+            params=params,
+            drift=Drift(vx_um_s=float(flow[0]), vy_um_s=float(flow[1])),
+            with_stats=False,
+        )
+    run_s = time.perf_counter() - t0
+    sc = score_analysis(res, truth, field_um=field, min_run_frames=scored_run_frames(rec.fps))
+    sc["analyse_s"] = run_s
+    sc["pixel_size_um"], sc["fps"] = rec.pixel_size_um, rec.fps
+    sc["p_len_median_um"] = float(res.pairing.get("p_len_median_um", np.nan))
+    if keep is not None:
+        keep.mkdir(parents=True, exist_ok=True)
+        res.frames.to_csv(keep / f"{d.name}_frames.csv", index=False)
+        res.runs.to_csv(keep / f"{d.name}_runs.csv", index=False)
+        truth.to_csv(keep / f"{d.name}_truth.csv", index=False)
+    return {k: v for k, v in sc.items() if not isinstance(v, (dict, list))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", action="append", required=True, help="NAME:CELLS:SEED[:VX:VY]")
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--size", type=int, default=512)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/indep/scenes"))
+    ap.add_argument("--keep", type=Path, default=None)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--set", action="append", default=[], help="section.key=value (JSON value)")
+    a = ap.parse_args(argv)
+    if a.out.exists():
+        print(f"{a.out}: exists; give another --out", file=sys.stderr)
+        return 2
+    overrides: dict = {}
+    for item in a.set:
+        key, value = item.split("=", 1)
+        section, name = key.split(".", 1)
+        try:
+            value = json.loads(value)
+        except json.JSONDecodeError:
+            pass
+        overrides.setdefault(section, {})[name] = value
+    results = {}
+    for spec in a.scene:
+        parts = spec.split(":")
+        name, cells, seed = parts[0], int(parts[1]), int(parts[2])
+        flow = (float(parts[3]), float(parts[4])) if len(parts) == 5 else (0.0, 0.0)
+        d = draw(name, cells, seed, flow, frames=a.frames, size=a.size, work=a.work)
+        results[spec] = score(d, flow, a.keep, overrides)
+        row = " ".join(f"{k} {results[spec][v]:.4f}" for k, v in FIGURES)
+        print(f"{spec:24s} {row}", flush=True)
+    print("means per scene kind")
+    kinds: dict[str, list[dict]] = {}
+    for spec, sc in results.items():
+        kinds.setdefault(spec.split(":")[0], []).append(sc)
+    for kind, scs in kinds.items():
+        row = " ".join(f"{k} {np.mean([sc[v] for sc in scs]):.4f}" for k, v in FIGURES)
+        print(f"{kind:10s} n={len(scs)} {row}")
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(results, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
