@@ -5,11 +5,12 @@ Usage::
     python experiments/independent/score.py --out /tmp/indep/scores.json \\
         --scene baseline:20:0 --scene dense:60:0 [--frames 200] [--size 512] [--keep DIR]
 
-Each ``--scene NAME:CELLS:SEED[:VX:VY]`` is drawn (cached under ``--work``), analysed with
-the default parameters (``bacttrack.pipeline.analyse``, the flow given as the drift, as the
-validation suite does) and scored with the suite's own figures
-(``bacttrack.evaluate.score_analysis``). The JSON holds every figure per scene; the table
-printed beside it shows the ones issue 21 sets targets for.
+Each ``--scene NAME:CELLS:SEED[:VX:VY]`` (with ``--bundle-length LO HI`` µm and
+``--signal`` x the calibrated brightness for all of them) is drawn (cached under
+``--work``), analysed with the default parameters (``bacttrack.pipeline.analyse``, the
+flow given as the drift, as the validation suite does) and scored with the suite's own
+figures (``bacttrack.evaluate.score_analysis``). The JSON holds every figure per scene;
+the table printed beside it shows the ones issue 21 sets targets for.
 """
 
 from __future__ import annotations
@@ -39,14 +40,30 @@ FIGURES = (
 )
 
 
-def draw(name: str, cells: int, seed: int, flow, *, frames: int, size: int, work: Path) -> Path:
+def draw(
+    name: str,
+    cells: int,
+    seed: int,
+    flow,
+    *,
+    frames: int,
+    size: int,
+    work: Path,
+    bundle_um: tuple[float, float] | None = None,
+    signal: float = 1.0,
+) -> Path:
     """The scene's folder (drawn once, then reused)."""
-    from draw_scene import draw_scene, write_scene
+    from draw_scene import SIGNAL_E, draw_scene, write_scene
 
-    d = work / f"{name}_c{cells}_s{seed}_f{frames}_{size}"
+    tag = "" if bundle_um is None else f"_L{bundle_um[0]:g}-{bundle_um[1]:g}"
+    tag += "" if signal == 1.0 else f"_sig{signal:g}"
+    d = work / f"{name}_c{cells}_s{seed}_f{frames}_{size}{tag}"
     if not (d / "truth_frames.csv").exists():
+        extra = {} if bundle_um is None else {"bundle_length_um": tuple(bundle_um)}
+        if signal != 1.0:
+            extra["signal_e"] = tuple(signal * e for e in SIGNAL_E)
         stack, truth = draw_scene(
-            n_cells=cells, n_frames=frames, shape=(size, size), seed=seed, flow_um_s=flow
+            n_cells=cells, n_frames=frames, shape=(size, size), seed=seed, flow_um_s=flow, **extra
         )
         write_scene(d, stack, truth)
     return d
@@ -99,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, default=Path("/tmp/indep/scenes"))
     ap.add_argument("--keep", type=Path, default=None)
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--bundle-length", type=float, nargs=2, default=None, help="LO HI (µm)")
+    ap.add_argument("--signal", type=float, default=1.0, help="x the calibrated brightness")
     ap.add_argument("--set", action="append", default=[], help="section.key=value (JSON value)")
     a = ap.parse_args(argv)
     if a.out.exists():
@@ -118,7 +137,17 @@ def main(argv: list[str] | None = None) -> int:
         parts = spec.split(":")
         name, cells, seed = parts[0], int(parts[1]), int(parts[2])
         flow = (float(parts[3]), float(parts[4])) if len(parts) == 5 else (0.0, 0.0)
-        d = draw(name, cells, seed, flow, frames=a.frames, size=a.size, work=a.work)
+        d = draw(
+            name,
+            cells,
+            seed,
+            flow,
+            frames=a.frames,
+            size=a.size,
+            work=a.work,
+            bundle_um=a.bundle_length,
+            signal=a.signal,
+        )
         results[spec] = score(d, flow, a.keep, overrides)
         row = " ".join(f"{k} {results[spec][v]:.4f}" for k, v in FIGURES)
         print(f"{spec:24s} {row}", flush=True)
