@@ -100,12 +100,18 @@ def score(d: Path, flow, keep: Path | None, overrides: dict | None = None) -> di
     sc["analyse_s"] = run_s
     sc["pixel_size_um"], sc["fps"] = rec.pixel_size_um, rec.fps
     sc["p_len_median_um"] = float(res.pairing.get("p_len_median_um", np.nan))
+    # the self-check a user sees without ground truth: which figures left the suite's range
+    sc["quality_warnings"] = " | ".join(res.quality.get("warnings", []))
     if keep is not None:
         keep.mkdir(parents=True, exist_ok=True)
         res.frames.to_csv(keep / f"{d.name}_frames.csv", index=False)
         res.runs.to_csv(keep / f"{d.name}_runs.csv", index=False)
         truth.to_csv(keep / f"{d.name}_truth.csv", index=False)
     return {k: v for k, v in sc.items() if not isinstance(v, (dict, list))}
+
+
+def _warned(sc: dict) -> str:
+    return f" warnings: {sc['quality_warnings']}" if sc.get("quality_warnings") else ""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -150,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         results[spec] = score(d, flow, a.keep, overrides)
         row = " ".join(f"{k} {results[spec][v]:.4f}" for k, v in FIGURES)
-        print(f"{spec:24s} {row}", flush=True)
+        print(f"{spec:24s} {row}{_warned(results[spec])}", flush=True)
     print("means per scene kind")
     kinds: dict[str, list[dict]] = {}
     for spec, sc in results.items():
