@@ -17,6 +17,8 @@ channel 1 green = bundle) and ``DIR/truth_frames.csv``.
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 from pathlib import Path
 
@@ -471,16 +473,33 @@ def draw_scene(
 def write_scene(
     out_dir: Path, stack: np.ndarray, truth: pd.DataFrame, px: float = 0.1083, fps: float = 100.0
 ) -> None:
-    """``out_dir/scene.tif`` (ImageJ TCYX hyperstack with calibration) and the truth CSV."""
+    """``out_dir/scene.tif`` (ImageJ TCYX hyperstack with calibration) and the truth CSV.
+
+    Never over an existing file: raises FileExistsError if either is there. Each is
+    written under a temporary name first, so an interrupted run leaves no partial file
+    under the final name.
+    """
+    out_dir = Path(out_dir)
+    names = (out_dir / "scene.tif", out_dir / "truth_frames.csv")
+    there = [str(p) for p in names if p.exists()]
+    if there:
+        raise FileExistsError(f"{', '.join(there)}: exists; choose another folder")
     out_dir.mkdir(parents=True, exist_ok=True)
-    tifffile.imwrite(
-        out_dir / "scene.tif",
-        stack,
-        imagej=True,
-        resolution=(1.0 / px, 1.0 / px),
-        metadata={"axes": "TCYX", "unit": "um", "finterval": 1.0 / fps},
-    )
-    truth.to_csv(out_dir / "truth_frames.csv", index=False)
+    tmp = [p.with_name(f".{p.name}.{os.getpid()}.part") for p in names]
+    try:
+        tifffile.imwrite(
+            tmp[0],
+            stack,
+            imagej=True,
+            resolution=(1.0 / px, 1.0 / px),
+            metadata={"axes": "TCYX", "unit": "um", "finterval": 1.0 / fps},
+        )
+        truth.to_csv(tmp[1], index=False)
+        for t, p in zip(tmp, names, strict=True):
+            os.link(t, p)  # fails rather than replace a file that appeared meanwhile
+    finally:
+        for t in tmp:
+            t.unlink(missing_ok=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -504,7 +523,11 @@ def main(argv: list[str] | None = None) -> int:
         pixel_size_um=args.pixel_size,
         fps=args.fps,
     )
-    write_scene(args.out, stack, truth, args.pixel_size, args.fps)
+    try:
+        write_scene(args.out, stack, truth, args.pixel_size, args.fps)
+    except FileExistsError as exc:
+        print(exc, file=sys.stderr)
+        return 2
     vis = truth[truth["visible"]]
     print(
         f"{args.out}: {stack.shape} in {time.perf_counter() - t0:.1f} s; "

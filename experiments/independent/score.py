@@ -5,12 +5,13 @@ Usage::
     python experiments/independent/score.py --out /tmp/indep/scores.json \\
         --scene baseline:20:0 --scene dense:60:0 [--frames 200] [--size 512] [--keep DIR]
 
-Each ``--scene NAME:CELLS:SEED[:VX:VY]`` (with ``--bundle-length LO HI`` µm and
-``--signal`` x the calibrated brightness for all of them) is drawn (cached under
-``--work``), analysed with the default parameters (``bacttrack.pipeline.analyse``, the
-flow given as the drift, as the validation suite does) and scored with the suite's own
-figures (``bacttrack.evaluate.score_analysis``). The JSON holds every figure per scene;
-the table printed beside it shows the ones issue 21 sets targets for.
+Each ``--scene NAME:CELLS:SEED[:VX:VY]`` is drawn (cached under ``--work``; with
+``--bundle-length LO HI`` µm, ``--signal`` x the calibrated brightness, ``--pixel-size``
+and ``--fps`` for all of them), analysed with the default parameters
+(``bacttrack.pipeline.analyse``, the flow given as the drift, as the validation suite
+does) and scored with the suite's own figures (``bacttrack.evaluate.score_analysis``).
+The JSON holds every figure per scene; the table printed beside it shows the ones issue
+21 sets targets for, and the self-check's warnings.
 """
 
 from __future__ import annotations
@@ -24,6 +25,10 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from bacttrack._cli_common import parse_set
+from bacttrack._io import check_output_file, output_files
+from bacttrack.errors import InputError
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -51,21 +56,26 @@ def draw(
     work: Path,
     bundle_um: tuple[float, float] | None = None,
     signal: float = 1.0,
+    pixel_size_um: float = 0.1083,
+    fps: float = 100.0,
 ) -> Path:
     """The scene's folder (drawn once, then reused)."""
     from draw_scene import SIGNAL_E, draw_scene, write_scene
 
     tag = "" if bundle_um is None else f"_L{bundle_um[0]:g}-{bundle_um[1]:g}"
     tag += "" if signal == 1.0 else f"_sig{signal:g}"
+    tag += "" if pixel_size_um == 0.1083 else f"_px{pixel_size_um:g}"
+    tag += "" if fps == 100.0 else f"_fps{fps:g}"
     d = work / f"{name}_c{cells}_s{seed}_f{frames}_{size}{tag}"
-    if not (d / "truth_frames.csv").exists():
+    if not (d / "truth_frames.csv").exists():  # write_scene refuses a half-written folder
         extra = {} if bundle_um is None else {"bundle_length_um": tuple(bundle_um)}
         if signal != 1.0:
             extra["signal_e"] = tuple(signal * e for e in SIGNAL_E)
+        extra.update(pixel_size_um=pixel_size_um, fps=fps)
         stack, truth = draw_scene(
             n_cells=cells, n_frames=frames, shape=(size, size), seed=seed, flow_um_s=flow, **extra
         )
-        write_scene(d, stack, truth)
+        write_scene(d, stack, truth, px=pixel_size_um, fps=fps)
     return d
 
 
@@ -104,9 +114,11 @@ def score(d: Path, flow, keep: Path | None, overrides: dict | None = None) -> di
     sc["quality_warnings"] = " | ".join(res.quality.get("warnings", []))
     if keep is not None:
         keep.mkdir(parents=True, exist_ok=True)
-        res.frames.to_csv(keep / f"{d.name}_frames.csv", index=False)
-        res.runs.to_csv(keep / f"{d.name}_runs.csv", index=False)
-        truth.to_csv(keep / f"{d.name}_truth.csv", index=False)
+        names = [keep / f"{d.name}_{part}.csv" for part in ("frames", "runs", "truth")]
+        # never over a file bacttrack did not write (the folder's registry)
+        with output_files(names) as tmp:
+            for table, path in zip((res.frames, res.runs, truth), tmp, strict=True):
+                table.to_csv(path, index=False)
     return {k: v for k, v in sc.items() if not isinstance(v, (dict, list))}
 
 
@@ -124,20 +136,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--bundle-length", type=float, nargs=2, default=None, help="LO HI (µm)")
     ap.add_argument("--signal", type=float, default=1.0, help="x the calibrated brightness")
-    ap.add_argument("--set", action="append", default=[], help="section.key=value (JSON value)")
+    ap.add_argument("--pixel-size", type=float, default=0.1083, help="µm per pixel")
+    ap.add_argument("--fps", type=float, default=100.0, help="frames per second")
+    ap.add_argument("--set", action="append", default=[], help="SECTION.KEY=VALUE (TOML value)")
     a = ap.parse_args(argv)
-    if a.out.exists():
-        print(f"{a.out}: exists; give another --out", file=sys.stderr)
+    overrides = parse_set(None, None, tuple(a.set))
+    try:
+        check_output_file(a.out)  # before the work, not after it
+        return _run(a, overrides)
+    except (InputError, FileExistsError) as exc:
+        print(exc, file=sys.stderr)
         return 2
-    overrides: dict = {}
-    for item in a.set:
-        key, value = item.split("=", 1)
-        section, name = key.split(".", 1)
-        try:
-            value = json.loads(value)
-        except json.JSONDecodeError:
-            pass
-        overrides.setdefault(section, {})[name] = value
+
+
+def _run(a: argparse.Namespace, overrides: dict) -> int:
     results = {}
     for spec in a.scene:
         parts = spec.split(":")
@@ -153,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
             work=a.work,
             bundle_um=a.bundle_length,
             signal=a.signal,
+            pixel_size_um=a.pixel_size,
+            fps=a.fps,
         )
         results[spec] = score(d, flow, a.keep, overrides)
         row = " ".join(f"{k} {results[spec][v]:.4f}" for k, v in FIGURES)
@@ -165,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
         row = " ".join(f"{k} {np.mean([sc[v] for sc in scs]):.4f}" for k, v in FIGURES)
         print(f"{kind:10s} n={len(scs)} {row}")
     a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(results, indent=1, default=float))
+    with output_files([a.out]) as (tmp,):  # never over a file bacttrack did not write
+        tmp.write_text(json.dumps(results, indent=1, default=float))
     return 0
 
 
