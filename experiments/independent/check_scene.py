@@ -162,6 +162,14 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("/tmp/indep"))
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
+    pngs = [args.out / n for n in ("compare.png", "zoom_rgb.png", "zoom_channels.png")]
+    there = [str(p) for p in pngs if p.exists()]
+    if there:  # never over a file this script may not have written
+        print(f"{', '.join(there)}: exists; give another --out", file=sys.stderr)
+        return 2
+    if not REAL.exists():
+        print(f"{REAL}: the real recording is not there; nothing to compare", file=sys.stderr)
+        return 2
     args.out.mkdir(parents=True, exist_ok=True)
 
     real = measure_real()
