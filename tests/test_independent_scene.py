@@ -21,6 +21,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from bacttrack.drift import Drift
@@ -74,3 +75,20 @@ def test_default_analysis_holds_on_an_independent_generators_scene(tmp_path):
     found = res.frames.loc[res.frames["mode"].isin(["push", "pull"]), "p_len_um"].median()
     assert np.isfinite(found)
     assert abs(found - true_attached) <= MAX_P_MEDIAN_ERROR_UM, (found, true_attached)
+
+
+def test_the_generator_never_writes_over_a_file(tmp_path):
+    draw = _draw_module()
+    stack = np.zeros((2, 2, 8, 8), np.uint16)
+    truth = pd.DataFrame({"cell_id": [0], "frame": [0]})
+    mine = tmp_path / "truth_frames.csv"
+    mine.write_text("a user's table\n")
+    with pytest.raises(FileExistsError, match="truth_frames.csv"):
+        draw.write_scene(tmp_path, stack, truth)
+    assert mine.read_text() == "a user's table\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["truth_frames.csv"]  # no partials
+    draw.write_scene(tmp_path / "new", stack, truth)
+    assert sorted(p.name for p in (tmp_path / "new").iterdir()) == [
+        "scene.tif",
+        "truth_frames.csv",
+    ]
