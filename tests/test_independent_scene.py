@@ -29,8 +29,7 @@ from bacttrack.evaluate import score_analysis, scored_run_frames
 from bacttrack.params import PipelineParams
 from bacttrack.pipeline import analyse, open_input
 
-DRAW = Path(__file__).resolve().parents[1] / "experiments" / "independent" / "draw_scene.py"
-VISIBLE_INSET_UM = 1.0  # the suite's convention (SceneSpec.visible_inset_um)
+HERE = Path(__file__).resolve().parents[1] / "experiments" / "independent"
 
 MIN_RECALL = 0.96
 MIN_PAIRED = 0.93
@@ -39,11 +38,15 @@ MIN_FRAME = 0.97
 MAX_P_MEDIAN_ERROR_UM = 0.3
 
 
-def _draw_module():
-    spec = importlib.util.spec_from_file_location("independent_draw_scene", DRAW)
+def _module(name: str):
+    spec = importlib.util.spec_from_file_location(f"independent_{name}", HERE / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def _draw_module():
+    return _module("draw_scene")
 
 
 @pytest.mark.slow
@@ -56,10 +59,7 @@ def test_default_analysis_holds_on_an_independent_generators_scene(tmp_path):
     assert rec.fps == pytest.approx(100.0) and rec.pixel_size_um == pytest.approx(0.1083)
     ny, nx = rec.red.shape[1:]
     field = ((ny - 1) * rec.pixel_size_um, (nx - 1) * rec.pixel_size_um)
-    inside = truth["x_um"].between(VISIBLE_INSET_UM, field[1] - VISIBLE_INSET_UM) & truth[
-        "y_um"
-    ].between(VISIBLE_INSET_UM, field[0] - VISIBLE_INSET_UM)
-    truth = truth.assign(visible=truth["visible"].astype(bool) & inside)
+    truth = _module("score").in_view(truth, field)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = analyse(rec, params=params, drift=Drift(vx_um_s=0.0, vy_um_s=0.0), with_stats=False)

@@ -79,6 +79,15 @@ def draw(
     return d
 
 
+def in_view(truth: pd.DataFrame, field_um: tuple[float, float]) -> pd.DataFrame:
+    """``truth`` with ``visible`` under the suite's convention
+    (``bacttrack.synth.SceneSpec.visible_inset_um``): a body whose centre lies within
+    1 µm of the border is half cut off and counts as out of view."""
+    lo, (h, w) = VISIBLE_INSET_UM, field_um
+    inside = truth["x_um"].between(lo, w - lo) & truth["y_um"].between(lo, h - lo)
+    return truth.assign(visible=truth["visible"].astype(bool) & inside)
+
+
 def score(d: Path, flow, keep: Path | None, overrides: dict | None = None) -> dict:
     from bacttrack.drift import Drift
     from bacttrack.evaluate import score_analysis, scored_run_frames
@@ -90,12 +99,7 @@ def score(d: Path, flow, keep: Path | None, overrides: dict | None = None) -> di
     rec = open_input(d / "scene.tif", params=params.stack)
     ny, nx = rec.red.shape[1:]
     field = ((ny - 1) * rec.pixel_size_um, (nx - 1) * rec.pixel_size_um)
-    # the suite's convention (bacttrack.synth SceneSpec.visible_inset_um): a body whose
-    # centre lies within 1 µm of the border is half cut off and counts as out of view
-    inside = truth["x_um"].between(VISIBLE_INSET_UM, field[1] - VISIBLE_INSET_UM) & truth[
-        "y_um"
-    ].between(VISIBLE_INSET_UM, field[0] - VISIBLE_INSET_UM)
-    truth["visible"] = truth["visible"].astype(bool) & inside
+    truth = in_view(truth, field)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
