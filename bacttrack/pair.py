@@ -54,7 +54,10 @@ field is crowded.
    to that bundle track (``track_weight`` x log of each). A neighbour's bundle that
    passes close is not taken (it belongs to the neighbour on both sides of the crossing),
    and a bundle track broken by the detector keeps its cell: pairs are made per frame,
-   so the next fragment takes over as soon as it appears.
+   so the next fragment takes over as soon as it appears. The body's pairs with other
+   bundle tracks count only over the frames this bundle track exists (and the bundle
+   track's with other bodies over the body track's frames), so the fragment before
+   does not count against the next one.
 5. Pairs of a (body track, bundle track) shorter than ``min_cooccurrence_frames`` are
    dropped (brief blips); merged blobs of two bundles (``merged_intensity_ratio``) are
    left unpaired. Rows whose best alternative (another bundle for the body, another body
@@ -453,10 +456,47 @@ def _window_counts(keys: np.ndarray, frames: np.ndarray, qkeys, qframes, w: int)
     return (hi - lo - own).astype(float)
 
 
-def track_term(
-    cand: _Candidates, chosen: np.ndarray, red_ids: np.ndarray, green_ids: np.ndarray, w: int
+def _span_counts(
+    keys: np.ndarray, frames: np.ndarray, qkeys, qframes, lo: np.ndarray, hi: np.ndarray
 ) -> np.ndarray:
-    """log share of the bundle track's and of the body's nearby assignments to this pair."""
+    """Per query, events with the same key in frames ``[lo, hi]``, its own frame excluded."""
+    if len(keys) == 0:
+        return np.zeros(len(qkeys))
+    span = int(max(frames.max(), qframes.max(), hi.max())) + 2
+    code = np.sort(keys * span + frames)
+    base = qkeys * span
+    n = np.searchsorted(code, base + hi, side="right") - np.searchsorted(code, base + lo, "left")
+    own = np.searchsorted(code, base + qframes, side="right") - np.searchsorted(
+        code, base + qframes, side="left"
+    )
+    return np.maximum(n - own, 0).astype(float)
+
+
+def _spans(ids: np.ndarray, frames: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, ...]:
+    """First and last frame of the tracks ``query`` (ids of the rows ``ids``, ``frames``)."""
+    s = pd.DataFrame({"i": ids, "f": frames}).groupby("i")["f"].agg(["min", "max"])
+    return s["min"].reindex(query).to_numpy(), s["max"].reindex(query).to_numpy()
+
+
+def track_term(
+    cand: _Candidates,
+    chosen: np.ndarray,
+    red_ids: np.ndarray,
+    green_ids: np.ndarray,
+    w: int,
+    *,
+    red_frames: np.ndarray | None = None,
+    green_frames: np.ndarray | None = None,
+) -> np.ndarray:
+    """log share of the bundle track's and of the body's nearby assignments to this pair.
+
+    With ``red_frames`` and ``green_frames`` (the frame of every row), the body's
+    assignments to other bundle tracks count only over the frames this bundle track
+    exists, and the bundle track's to other bodies only over the body track's frames: a
+    fragment of a bundle track broken by the detector does not compete with the fragment
+    before it, so it is not held against the new one (nor a new body fragment against
+    the old one).
+    """
     r = red_ids[cand.ri]
     g = green_ids[cand.gj]
     big = int(max(g.max(initial=0), 0)) + 1
@@ -464,8 +504,14 @@ def track_term(
     f = cand.frame
     c = chosen
     both = _window_counts(pair[c], f[c], pair, f, w)
-    of_green = _window_counts(g[c], f[c], g, f, w)
-    of_red = _window_counts(r[c], f[c], r, f, w)
+    if red_frames is None or green_frames is None:
+        of_green = _window_counts(g[c], f[c], g, f, w)
+        of_red = _window_counts(r[c], f[c], r, f, w)
+    else:
+        r0, r1 = _spans(red_ids, red_frames, r)
+        g0, g1 = _spans(green_ids, green_frames, g)
+        of_green = _span_counts(g[c], f[c], g, f, np.maximum(f - w, r0), np.minimum(f + w, r1))
+        of_red = _span_counts(r[c], f[c], r, f, np.maximum(f - w, g0), np.minimum(f + w, g1))
     return np.log((both + 1) / (of_green + 1)) + np.log((both + 1) / (of_red + 1))
 
 
@@ -629,7 +675,13 @@ def _pair_once(
         if params.track_weight > 0:
             for _ in range(params.track_passes):
                 ll_t = ll + params.track_weight * track_term(
-                    cand, chosen, rid, gid, params.track_window_frames
+                    cand,
+                    chosen,
+                    rid,
+                    gid,
+                    params.track_window_frames,
+                    red_frames=red["frame"].to_numpy(),
+                    green_frames=green["frame"].to_numpy(),
                 )
                 chosen = assign(cand, ll_t, min_log_ratio=params.min_log_ratio)
             ll = ll_t

@@ -32,6 +32,16 @@ Chosen from the validation suite's 16 conditions (:mod:`bacttrack.synth.conditio
   (``VALIDATED_FPS``); at 25 frames/s its baseline had 18 identity changes per 1000
   cell-frames (0.8 at 100).
 
+- encounters: the share of detected body positions with another cell's body centre
+  within ``ENCOUNTER_UM`` = 2.5 µm (just over a body length: touching, overlapping or
+  passing side by side, where identities swap and bundles are confused). On the suite
+  at 0.2.0.dev22 (512² x 200 frames, seeds 0-2) it is 0.03-0.11 in the ordinary strict
+  conditions (<= 20 cells per 512²), 0.13-0.16 with crossing cells, 0.18-0.27 with
+  touching cells, 0.19-0.25 at 60 and 0.33-0.34 at 120 cells per 512². Every scene
+  above 0.15 misses a strict target (identity changes 2.6-12 per 1000, or own bundle
+  0.92-0.97, or paired 0.83-0.94) -> ``MAX_ENCOUNTER_FRACTION`` = 0.15. The other
+  figures stay inside their ranges at 60 cells per 512², so this is the one that says so.
+
 Re-derive them when the suite's scenes or the detector change. Checked again for 0.2.0.dev1
 (``detect.settings.SPLIT_DEPTH`` 0.85; 512² x 200 frames, seed 0): strict conditions
 paired 0.86-0.95, fragments <= 2.4 per 1000, ambiguous <= 2.4 %, interpolated 1.4-7.2 %
@@ -71,7 +81,7 @@ import pandas as pd
 
 from ._schema import require_columns
 
-__all__ = ["quality_check", "fragment_ends"]
+__all__ = ["encounter_fraction", "fragment_ends", "quality_check"]
 
 MIN_PAIRED_FRACTION = 0.6
 MAX_MEDIAN_P_UM = 3.8
@@ -81,6 +91,8 @@ MAX_AMBIGUOUS_FRACTION = 0.08
 MAX_INTERPOLATED_FRACTION = 0.12
 MAX_SPLIT_FRACTION = 0.25
 MAX_BODY_INTERPOLATED_FRACTION = 0.08
+MAX_ENCOUNTER_FRACTION = 0.15
+ENCOUNTER_UM = 2.5
 #: frame rates of the suite's scenes (fps_50, the paper's 100, fps_200)
 VALIDATED_FPS = (50.0, 200.0)
 # an end this close to the field's edge is a cell leaving the field, not a lost track
@@ -132,6 +144,42 @@ def fragment_ends(
     return last.loc[inside & (last["frame"] < end), ["cell_id", "frame", "x_um", "y_um"]]
 
 
+def encounter_fraction(frames: pd.DataFrame, *, radius_um: float = ENCOUNTER_UM) -> float:
+    """Share of detected body positions with another cell's body within ``radius_um``.
+
+    Parameters
+    ----------
+    frames : pandas.DataFrame
+        ``cell_id, frame, x_um, y_um``; rows with ``body_interpolated`` True (no
+        detection there) are left out.
+    radius_um : float
+        Centre-to-centre distance (µm) that counts as an encounter.
+
+    Returns
+    -------
+    float
+        NaN without rows.
+    """
+    require_columns(frames, ["cell_id", "frame", "x_um", "y_um"], "frames")
+    f = frames
+    if "body_interpolated" in f:
+        f = f[~f["body_interpolated"].fillna(False).astype(bool)]
+    if not len(f):
+        return float("nan")
+    from scipy.spatial import cKDTree
+
+    # frames far apart on a third axis: one tree, pairs within a frame only
+    sep = 2.0 * radius_um + 1.0
+    xyz = np.column_stack([f["x_um"], f["y_um"], f["frame"].to_numpy(float) * sep])
+    ok = np.isfinite(xyz).all(axis=1)
+    pairs = cKDTree(xyz[ok]).query_pairs(radius_um, output_type="ndarray")
+    ids = f["cell_id"].to_numpy()[ok]
+    pairs = pairs[ids[pairs[:, 0]] != ids[pairs[:, 1]]]
+    hit = np.zeros(int(ok.sum()), bool)
+    hit[pairs.ravel()] = True
+    return float(hit.mean())
+
+
 def _share(mask: pd.Series, among: pd.Series) -> float:
     n = int(among.sum())
     return float((mask & among).sum() / n) if n else float("nan")
@@ -176,7 +224,8 @@ def quality_check(
         ``fragments_per_1000``, ``ambiguous_fraction``, ``interpolated_fraction``,
         ``split_fraction`` (paired frames whose bundle is half of a split merged blob),
         ``body_interpolated_fraction`` (rows whose body position is interpolated over a
-        gap of its track) and the ``ranges`` checked.
+        gap of its track), ``encounter_fraction`` (:func:`encounter_fraction`) and the
+        ``ranges`` checked.
     warnings : list of str
         One line per figure outside its range (empty when all are within).
     """
@@ -216,6 +265,8 @@ def quality_check(
         "split_fraction": _share(split, paired),
         # rows of a body interpolated over a gap of its track (no detection there)
         "body_interpolated_fraction": float(body_interp.mean()) if n else float("nan"),
+        # bodies within ENCOUNTER_UM of another: how crowded the analysis found the field
+        "encounter_fraction": encounter_fraction(frames) if n else float("nan"),
         "ranges": {
             "min_paired_fraction": MIN_PAIRED_FRACTION,
             "max_median_p_um": MAX_MEDIAN_P_UM,
@@ -225,6 +276,8 @@ def quality_check(
             "max_interpolated_fraction": MAX_INTERPOLATED_FRACTION,
             "max_split_fraction": MAX_SPLIT_FRACTION,
             "max_body_interpolated_fraction": MAX_BODY_INTERPOLATED_FRACTION,
+            "max_encounter_fraction": MAX_ENCOUNTER_FRACTION,
+            "encounter_um": ENCOUNTER_UM,
             "validated_fps": list(VALIDATED_FPS),
         },
     }
@@ -298,6 +351,15 @@ def _warnings(f: dict[str, Any]) -> list[str]:
             f"as two merged bundles (validated <= {MAX_SPLIT_FRACTION:.0%}): bundles touch "
             "often (a crowded field) or their brightness jumps (focus); P of those frames is "
             "less certain ([pair] split_merged_ratio, cell_split_ratio)"
+        )
+    enc = f.get("encounter_fraction", float("nan"))
+    if np.isfinite(enc) and enc > MAX_ENCOUNTER_FRACTION:
+        out.append(
+            f"quality: {enc:.1%} of detected bodies have another cell's body within "
+            f"{ENCOUNTER_UM:g} µm (validated <= {MAX_ENCOUNTER_FRACTION:.0%}): a crowded "
+            "field; expect more identity changes and bundles paired with a neighbour (the "
+            "suite at 60 cells per 512²: 4-5 identity changes per 1000 cell-frames, "
+            "own bundle 0.96-0.98)"
         )
     bi = f.get("body_interpolated_fraction", float("nan"))
     if np.isfinite(bi) and bi > MAX_BODY_INTERPOLATED_FRACTION:

@@ -797,6 +797,42 @@ def test_cell_p_term_favours_the_cells_own_p_length():
         PairParams(cell_p_weight=1.0)
 
 
+def test_track_term_does_not_hold_a_bundle_tracks_earlier_fragment_against_the_next():
+    """Body 0 paired with bundle track A over frames 0-19; A ends and the detector's next
+    fragment B starts at frame 20, beside a neighbour's bundle track C that exists all
+    along and was paired with body 1. With the track spans, B at frame 21 owes nothing to
+    the body's pairs with A (they never coexisted); C, paired with another body while it
+    coexisted with body 0, is still penalised. Without the spans, B would be."""
+    from bacttrack.pair import _Candidates, track_term
+
+    frames = np.arange(40)
+    # red rows: body 0 in frames 0-39 (rows 0-39), body 1 in frames 0-39 (rows 40-79)
+    red_ids = np.r_[np.zeros(40, int), np.ones(40, int)]
+    red_frames = np.r_[frames, frames]
+    # green rows: A in 0-19 (rows 0-19), B in 20-39 (rows 20-39), C in 0-39 (rows 40-79)
+    green_ids = np.r_[np.full(20, 10), np.full(20, 11), np.full(40, 12)]
+    green_frames = np.r_[frames[:20], frames[20:], frames]
+    # chosen: body 0 with A in 0-19, body 1 with C in 0-39; then the query candidates
+    ri = np.r_[np.arange(20), 40 + frames, 21, 21]
+    gj = np.r_[np.arange(20), 40 + frames, 21, 61]
+    chosen = np.r_[np.ones(60, bool), False, False]
+    cand = _Candidates(
+        ri=ri,
+        gj=gj,
+        d=np.full(len(ri), 2.9),
+        geo=np.zeros(len(ri)),
+        frame=red_frames[ri],
+        unambiguous=np.zeros(len(ri), bool),
+    )
+    kw = dict(red_frames=red_frames, green_frames=green_frames)
+    term = track_term(cand, chosen, red_ids, green_ids, 10, **kw)
+    to_b, to_c = term[-2], term[-1]
+    assert to_b == 0.0  # nothing held against the new fragment
+    assert to_c < -2.0  # the neighbour's bundle track: paired with body 1 all along
+    old = track_term(cand, chosen, red_ids, green_ids, 10)
+    assert old[-2] < -1.5  # without the spans, the earlier fragment counted against B
+
+
 def test_a_merge_that_is_a_track_of_its_own_is_split_by_the_cells_own_brightness():
     """Two pushers whose bundles (1.2 µm apart, side by side across cell 1's axis) are
     seen for 15 frames as one blob, a new track whose median is the blob's: the track's

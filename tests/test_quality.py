@@ -7,8 +7,11 @@ import pandas as pd
 import pytest
 
 from bacttrack.quality import (
+    ENCOUNTER_UM,
+    MAX_ENCOUNTER_FRACTION,
     MAX_FRAGMENTS_PER_1000,
     MIN_PAIRED_FRACTION,
+    encounter_fraction,
     fragment_ends,
     quality_check,
 )
@@ -148,3 +151,28 @@ def test_body_interpolated_share_of_all_rows():
     assert not any("body positions" in w for w in warns)
     f.loc[f.index[: int(0.1 * len(f))], "body_interpolated"] = True  # 10 %: above 8 %
     assert any("body positions" in w for w in quality_check(f, field_um=FIELD_UM)[1])
+
+
+def test_encounters_counted_between_cells_and_warned_when_crowded():
+    """Ten cells 4 µm apart never meet (> ENCOUNTER_UM). Cell 1 then moves to 1.5 µm
+    from cell 0 for the first 40 of 200 frames: 80 of the 2000 body positions (both
+    cells, 4 %) are in an encounter: inside the range. Cells 0-3 stacked 1.5 µm apart
+    for all 200 frames (40 %) warn. Rows with an interpolated body (no detection) do not
+    count."""
+    f = frames_table()
+    assert encounter_fraction(f) == 0.0
+    near = f.cell_id.eq(1) & f.frame.lt(40)
+    f.loc[near, "y_um"] = f.loc[near, "y_um"] - 4.0 + 1.5
+    assert encounter_fraction(f) == pytest.approx(80 / len(f))
+    figs, warns = quality_check(f, field_um=FIELD_UM, last_frame=199)
+    assert figs["encounter_fraction"] == pytest.approx(0.04)
+    assert figs["ranges"]["max_encounter_fraction"] == MAX_ENCOUNTER_FRACTION
+    assert warns == []
+    f["body_interpolated"] = f.cell_id.eq(0) & f.frame.lt(20)  # cell 0 hidden: 20 frames
+    assert encounter_fraction(f) == pytest.approx(40 / (len(f) - 20))
+    crowded = frames_table()
+    crowded["y_um"] = np.where(crowded.cell_id < 4, 5.0 + 1.5 * crowded.cell_id, crowded.y_um)
+    assert 1.5 < ENCOUNTER_UM
+    figs, warns = quality_check(crowded, field_um=FIELD_UM, last_frame=199)
+    assert figs["encounter_fraction"] == pytest.approx(0.4)
+    assert len(warns) == 1 and "crowded" in warns[0] and "40.0%" in warns[0]
