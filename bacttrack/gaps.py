@@ -304,16 +304,38 @@ MERGE_MIN_MARGIN = 2.0 * np.log(3.0)
 # two parts: about the 75th percentile of chi-square with 8 degrees of freedom): the
 # wrong end or start
 MERGE_MAX_COST_PER_PART = 5.0
+# a cell may reverse inside the blob: its run ends within the merge with chance
+# 1 - exp(-duration / MERGE_RUN_TIME_S), the paper's mean run time (0.25-0.62 s per
+# mode and condition), and its velocity turns about. A reading may have one of its two
+# cells reverse (both at once, a head-on pass read as a bounce, is left out)
+MERGE_RUN_TIME_S = 0.4
 
 
-def _part_cost(before: np.ndarray, after: np.ndarray, look_before: dict, look_after: dict) -> float:
-    """Unlikeness of a track entering a blob and one leaving it being the same cell.
+def _part_cost(
+    before: np.ndarray, after: np.ndarray, look_before: dict, look_after: dict
+) -> tuple[float, float]:
+    """Unlikeness of a track entering a blob and one leaving it being the same cell:
+    ``(straight on, reversed)``, the second with the leaving velocity turned about.
 
     ``before``, ``after``: fitted lines ([[x, y], [vx, vy]]) at the middle of the merge.
     """
     dp = np.hypot(*(before[0] - after[0])) / MERGE_POS_SIGMA_UM
     dv = np.hypot(*(before[1] - after[1])) / MERGE_VEL_SIGMA_UM_S
-    return float(dp**2 + dv**2 + _unlike(look_before, look_after))
+    rv = np.hypot(*(before[1] + after[1])) / MERGE_VEL_SIGMA_UM_S
+    rest = dp**2 + _unlike(look_before, look_after)
+    return float(rest + dv**2), float(rest + rv**2)
+
+
+def _reading_cost(parts: list[tuple[float, float]], p_reverse: float) -> float:
+    """-2 log likelihood of a reading of its parts' costs, at most one cell reversed."""
+    if p_reverse <= 0:
+        return sum(c for c, _ in parts)
+    keep, turn = -2.0 * np.log1p(-p_reverse), -2.0 * np.log(p_reverse)
+    straight = sum(c for c, _ in parts) + keep * len(parts)
+    best = straight
+    for c, r in parts:
+        best = min(best, straight - c - keep + r + turn)
+    return float(best)
 
 
 def bridge_merges(
@@ -334,8 +356,10 @@ def bridge_merges(
     tracks leaving the blob is A's cell and which is M's is decided as for a crossing:
     by lines fitted over ``fit_frames`` frames before the merge (A, M) and after the
     parting (B, M), compared at the middle of the merge (:func:`_part_cost`), and by
-    appearance. Where the carrier is seen on one side only, the comparison is with that
-    side alone.
+    appearance. Either reading may have one of its cells reverse inside the blob, with
+    the chance that its run ends within the merge (:data:`MERGE_RUN_TIME_S`,
+    :func:`_reading_cost`). Where the carrier is seen on one side only, the comparison
+    is with that side alone.
 
     A bridge is left open (a fragment, one identity error, rather than a possible
     exchange of two cells, four) when the two readings are within
@@ -407,18 +431,22 @@ def bridge_merges(
         look_a, look_m, look_b, look_n = (
             _summary({c: v[ix] for c, v in looks.items()}) for ix in segs
         )
-        straight = _part_cost(la, lb, look_a, look_b)
-        swapped, parts = np.inf, 1
+        pr = 1.0 - np.exp(-(fb - fa) / fps / MERGE_RUN_TIME_S)
+        s_parts = [_part_cost(la, lb, look_a, look_b)]
+        w_parts: list[tuple[float, float]] = []
+        parts = 1
         # where the carrier is seen on both sides, its own continuity counts too; where
         # only on one side, that side is the alternative
         if lm is not None and ln is not None:
-            straight += _part_cost(lm, ln, look_m, look_n)
-            swapped = _part_cost(la, ln, look_a, look_n) + _part_cost(lm, lb, look_m, look_b)
+            s_parts.append(_part_cost(lm, ln, look_m, look_n))
+            w_parts = [_part_cost(la, ln, look_a, look_n), _part_cost(lm, lb, look_m, look_b)]
             parts = 2
         elif ln is not None:
-            swapped = _part_cost(la, ln, look_a, look_n)
+            w_parts = [_part_cost(la, ln, look_a, look_n)]
         elif lm is not None:
-            swapped = _part_cost(lm, lb, look_m, look_b)
+            w_parts = [_part_cost(lm, lb, look_m, look_b)]
+        straight = _reading_cost(s_parts, pr)
+        swapped = _reading_cost(w_parts, pr) if w_parts else np.inf
         if abs(swapped - straight) < MERGE_MIN_MARGIN:
             return None  # a wrong guess costs two swaps and two fragments; leave it
         swap = swapped < straight

@@ -465,3 +465,55 @@ def test_unrelated_start_beside_a_track_is_not_bridged():
     b = _path((24.4, -1.2), (-20.0, 0.0), range(60, 100), truth=2, rng=rng, intensity=20000.0)
     trk = link_channel(pd.concat([m, a, b]), params=LinkParams(), fps=FPS)
     assert _pure(trk) and trk.track_id.nunique() == 3
+
+
+def _reversal_in_blob(rng, fps=50.0):
+    """The linked tracks of two cells that meet in a blob at frame 50 while one reverses.
+
+    Cell 0 swims on at (20, 17) µm/s; cell 1 swims at (-25, 25) µm/s and, as they meet,
+    reverses to (27, -24). The frame-to-frame linker carried the blob on cell 0's track
+    and then continued it on cell 1's reversed exit, the nearer one; cell 1's own track
+    ended at the blob, and cell 0's exit starts a new one. Columns as bridge_merges
+    takes them, with ``truth``."""
+    f = np.arange(100)
+    t = (f - 50) / fps
+    v0, v1, v1r = np.array([20.0, 17.0]), np.array([-25.0, 25.0]), np.array([27.0, -24.0])
+    c0 = t[:, None] * v0 + rng.normal(0, 0.02, (100, 2))
+    c1 = np.where(t[:, None] < 0, t[:, None] * v1, t[:, None] * v1r) + (0.0, 0.3)
+    c1 = c1 + rng.normal(0, 0.02, (100, 2))
+    blob = np.hypot(*(c0 - c1).T) < 1.5
+    assert 2 <= blob.sum() <= 6
+    first, last = np.flatnonzero(blob)[[0, -1]]
+    rows = []
+    for i in f:
+        if blob[i]:  # one detection at the midpoint, on the carrier (cell 0's track)
+            rows.append((1, i, *(0.5 * (c0[i] + c1[i])), 2000.0, 800, -1))
+            continue
+        after = i > last
+        rows.append((3 if after else 1, i, *c0[i], 1000.0, 400, 0))  # cell 0
+        rows.append((1 if after else 2, i, *c1[i], 1000.0, 400, 1))  # cell 1
+    cols = ["particle", "frame", "_x", "_y", "intensity", "area_px", "truth"]
+    return pd.DataFrame(rows, columns=cols), first
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_merge_bridge_allows_a_cell_to_reverse_inside_the_blob(seed, monkeypatch):
+    """A P. putida run lasts 0.25-0.62 s, so a cell may well reverse while it touches
+    another (at 50 frames/s here). Read with straight-on motion only, cell 1's reversed
+    exit looks like cell 0's and the bridge gives each cell the other's exit or none. With
+    the chance of one reversal inside the merge, each cell keeps its own track."""
+    import bacttrack.gaps as gaps
+
+    kw = dict(max_frames=LinkParams().merge_bridge_frames, radius_um=2.0, fps=50.0)
+    linked, _ = _reversal_in_blob(np.random.default_rng(seed))
+    out = gaps.bridge_merges(linked, **kw)
+    cells = out[out.truth >= 0]
+    assert cells.groupby("particle").truth.nunique().max() == 1
+    assert cells.groupby("truth").particle.nunique().max() == 1
+    monkeypatch.setattr(gaps, "MERGE_RUN_TIME_S", 1e9)  # no reversals: the old reading
+    old = gaps.bridge_merges(linked, **kw)
+    cells = old[old.truth >= 0]
+    assert (
+        cells.groupby("particle").truth.nunique().max() > 1
+        or cells.groupby("truth").particle.nunique().max() > 1
+    )
