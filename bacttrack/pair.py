@@ -445,21 +445,14 @@ def cell_p_term(
 
 def _window_counts(keys: np.ndarray, frames: np.ndarray, qkeys, qframes, w: int) -> np.ndarray:
     """Per query, events with the same key within ±w frames, the query's own frame excluded."""
-    if len(keys) == 0:
-        return np.zeros(len(qkeys))
-    span = int(max(frames.max(), qframes.max())) + 2 * w + 2
-    code = np.sort(keys * span + frames + w)
-    q = qkeys * span + qframes + w
-    lo = np.searchsorted(code, q - w, side="left")
-    hi = np.searchsorted(code, q + w, side="right")
-    own = np.searchsorted(code, q, side="right") - np.searchsorted(code, q, side="left")
-    return (hi - lo - own).astype(float)
+    return _span_counts(keys, frames, qkeys, qframes, np.maximum(qframes - w, 0), qframes + w)
 
 
 def _span_counts(
     keys: np.ndarray, frames: np.ndarray, qkeys, qframes, lo: np.ndarray, hi: np.ndarray
 ) -> np.ndarray:
-    """Per query, events with the same key in frames ``[lo, hi]``, its own frame excluded."""
+    """Per query, events with the same key in frames ``[lo, hi]`` (frames >= 0), its own
+    frame excluded."""
     if len(keys) == 0:
         return np.zeros(len(qkeys))
     span = int(max(frames.max(), qframes.max(), hi.max())) + 2
@@ -469,7 +462,7 @@ def _span_counts(
     own = np.searchsorted(code, base + qframes, side="right") - np.searchsorted(
         code, base + qframes, side="left"
     )
-    return np.maximum(n - own, 0).astype(float)
+    return (n - own).astype(float)
 
 
 def _spans(ids: np.ndarray, frames: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, ...]:
