@@ -144,19 +144,23 @@ def carry_bundle(
     A bundle stays at its pole (a push/pull reversal flips the velocity, not P), so
     where a cell is paired before and after a stretch of at most ``max_gap_frames``
     unpaired frames (a bundle merged with a neighbour's, missed out of focus, or given
-    to another body), P of each side is turned with the body axis to every frame of the
-    gap and the two are blended linearly. The gap is filled only when the two sides
-    agree: P of the frame before, turned to the frame after, lies within ``agree_um`` of
-    P there (no wrapping or unwrapping, no pole change inside). Filled rows are marked
-    ``flag_interpolated`` and keep an empty ``green_track_id`` (no detection was seen
-    there); nothing is extrapolated past a track's first or last pair.
+    to another body), P of each side is turned with the body axis and the two are
+    blended linearly. The body axis turns from its angle at the last pair to its angle
+    at the next at a steady rate; the angles measured inside the gap are not used, as
+    there the body is most often merged with a neighbour's. The gap is filled only when
+    the two sides agree: P of the frame before, turned to the frame after, lies within
+    ``agree_um`` of P there (no wrapping or unwrapping, no pole change inside). Filled
+    rows are marked ``flag_interpolated`` and keep an empty ``green_track_id`` (no
+    detection was seen there); nothing is extrapolated past a track's first or last
+    pair.
 
     Parameters
     ----------
     paired : DataFrame
         :func:`pair_tracks` rows sorted by ``cell_id, frame``.
     orientation_deg : (N,) float ndarray or None
-        Body axis angle of every row (NaN where unknown; None: no turning).
+        Body axis angle of every row (NaN where unknown; None: no turning). Only the
+        paired rows' angles are used.
     held : (N,) bool ndarray, optional
         Rows to leave unpaired whatever their neighbours (e.g. merged bodies).
     """
@@ -173,16 +177,21 @@ def carry_bundle(
     a, b = idx[:-1], idx[1:]
     gap = frame[b] - frame[a] - 1
     ok = (cell[a] == cell[b]) & (b - a > 1) & (gap <= max_gap_frames)
-    qx, qy = _rotate(px[a], py[a], _axis_turn(ori[b], ori[a]))
+    turn = _axis_turn(ori[b], ori[a])
+    qx, qy = _rotate(px[a], py[a], turn)
     ok &= np.hypot(qx - px[b], qy - py[b]) <= agree_um
     interp = paired["flag_interpolated"].to_numpy(bool).copy()
-    for i, j in zip(a[ok], b[ok], strict=True):
+    for k in np.flatnonzero(ok):
+        i, j = a[k], b[k]
         rows = np.arange(i + 1, j)  # unpaired: i and j are consecutive pairs
         if held is not None:
             rows = rows[~held[rows]]
         w = (frame[rows] - frame[i]) / (frame[j] - frame[i])
-        ax, ay = _rotate(px[i], py[i], _axis_turn(ori[rows], ori[i]))
-        cx, cy = _rotate(px[j], py[j], _axis_turn(ori[rows], ori[j]))
+        # the turn from one end to the other, spread linearly over the gap: the rows'
+        # own axis is most often a merged blob's (an encounter is why the cell is
+        # unpaired), which turned P by up to 90 degrees
+        ax, ay = _rotate(px[i], py[i], w * turn[k])
+        cx, cy = _rotate(px[j], py[j], -(1 - w) * turn[k])
         fx[rows] = bx[rows] + (1 - w) * ax + w * cx
         fy[rows] = by[rows] + (1 - w) * ay + w * cy
         interp[rows] = True

@@ -538,6 +538,21 @@ def test_unpaired_stretch_is_carried_with_the_turning_body():
     assert flat.set_index("frame").loc[50:61, "flag_x_um"].isna().all()
 
 
+def test_carry_turns_p_from_the_paired_ends_not_the_gaps_merged_axis():
+    """Inside an encounter the body blob's axis is the pair's: here 70 degrees off for
+    the 12 lost frames. The carry turns P from the angles at the two ends (36 degrees
+    at a steady rate), so the bundle stays where it is; turned by the blob's axis it
+    would sit 2 x 2.9 x sin(35 degrees) = 3.3 µm away."""
+    red, green, bundle = turning_cell()
+    gone = green.frame.between(50, 61)
+    blob = red.frame.between(50, 61)
+    red.loc[blob, "orientation_deg"] += 70.0
+    gap = pair_tracks(red, green[~gone], params=PARAMS).set_index("frame").loc[50:61]
+    assert gap["flag_interpolated"].all()
+    err = np.hypot(gap.flag_x_um - bundle[50:62, 0], gap.flag_y_um - bundle[50:62, 1])
+    assert np.median(err) < 0.25 and err.max() < 0.45
+
+
 def test_carry_stops_at_long_gaps_track_ends_and_changed_p():
     red, green, bundle = turning_cell()
     # one frame longer a gap than carry_gap_frames, and the first and last 10 frames:
