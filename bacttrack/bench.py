@@ -239,6 +239,9 @@ SUITE_COLUMNS = (  # (score key, header, format, scale)
     ("paired_fraction", "paired", "{:.3f}", 1.0),
     ("own_bundle", "own", "{:.4f}", 1.0),
     ("own_bundle_all", "own_all", "{:.4f}", 1.0),  # out of focus too; no target
+    # own bundle of the cells away from others (no target), and the share in encounters
+    ("own_bundle_apart", "own_apart", "{:.4f}", 1.0),
+    ("encounter_share", "enc", "{:.2f}", 1.0),
     ("frame_accuracy", "frame", "{:.4f}", 1.0),
     ("run_accuracy", "run", "{:.3f}", 1.0),
     ("identity_per_1000", "id/1k", "{:.1f}", 1.0),
@@ -250,7 +253,9 @@ def format_suite_table(results: list[dict[str, Any]]) -> str:
     """The suite as a table; a ``*`` marks a figure that misses its target.
 
     Columns: body recall, in-focus cell-frames paired, own bundle (of those paired; own_all:
-    of every paired frame, out of focus too), frame-label accuracy (paired frames),
+    of every paired frame, out of focus too; own_apart: of the paired cells with no other
+    cell's body or bundle within 2.5 µm of theirs; enc: the share of in-focus cell-frames
+    with one), frame-label accuracy (paired frames),
     run-label accuracy (runs >= 10 frames), identity swaps + fragments per
     1000 matched cell-frames, max difference of the run shares per mode (points).
     """

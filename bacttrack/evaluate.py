@@ -340,6 +340,49 @@ def own_bundle_fraction(mf: pd.DataFrame, truth: pd.DataFrame) -> float:
     return own / len(p)
 
 
+def apart_from_others(mf: pd.DataFrame, truth: pd.DataFrame, *, within_um: float) -> np.ndarray:
+    """Which matched frames show a cell away from every other cell.
+
+    True where no other cell's true body lies within ``within_um`` of the cell's true
+    body and no other cell's true bundle within ``within_um`` of its true bundle. With
+    ``within_um`` = :data:`bacttrack.quality.ENCOUNTER_UM` this is the self-check's
+    notion of an encounter, seen from the truth.
+
+    Parameters
+    ----------
+    mf : DataFrame
+        Matched frames (:func:`_matched_frames`: ``frame, tx_um, ty_um, tflag_x_um,
+        tflag_y_um``).
+    truth : DataFrame
+        Truth per cell and frame, every cell (in the field or not).
+
+    Returns
+    -------
+    (N,) bool ndarray
+        In the order of ``mf``'s rows.
+    """
+    out = np.zeros(len(mf), dtype=bool)
+    pos = {f: i for f, i in mf.groupby("frame").indices.items()}
+    for frame, t in truth.groupby("frame"):
+        rows = pos.get(frame)
+        if rows is None:
+            continue
+        if len(t) < 2:
+            out[rows] = True
+            continue
+        g = mf.iloc[rows]
+        far = np.ones(len(rows), dtype=bool)
+        for xy, txy in (
+            (("x_um", "y_um"), ("tx_um", "ty_um")),
+            (("flag_x_um", "flag_y_um"), ("tflag_x_um", "tflag_y_um")),
+        ):
+            # the nearest truth object is the cell's own (distance 0): look at the second
+            d, _ = cKDTree(t[list(xy)].to_numpy(float)).query(g[list(txy)].to_numpy(float), k=2)
+            far &= d[:, 1] > within_um
+        out[rows] = far
+    return out
+
+
 def mode_scores(
     frames: pd.DataFrame,
     runs: pd.DataFrame,
@@ -514,6 +557,9 @@ def score_analysis(
         (where the paired bundle lies, same frames; :func:`bundle_position_scores`),
         ``frame_accuracy`` (per-frame mode over paired in-focus frames), ``run_accuracy``
         (label of runs >= ``min_run_frames`` vs the true mode of most of their frames),
+        ``encounter_share``, ``paired_fraction_apart|encounter`` and
+        ``own_bundle_apart|encounter`` (the two figures split by encounters with other
+        cells; :func:`encounter_scores`),
         ``swaps_per_1000``, ``fragments_per_1000``, ``identity_per_1000`` (their sum, per
         1000 matched cell-frames; :func:`identity_switches` with ``persistent=True``), the
         run shares (:func:`run_share_scores`), the counts behind them, and per true mode
@@ -547,6 +593,9 @@ def score_analysis(
         # split in two still gives the right label with a P 0.8 µm short)
         **bundle_position_scores(focus),
         "own_bundle_all": modes["own_bundle"],
+        # the same two figures split by encounters (another cell's body within
+        # ENCOUNTER_UM of the body, or its bundle of the bundle): where pairing fails
+        **encounter_scores(focus, truth),
         "frame_accuracy": modes["frame_accuracy"],
         "run_accuracy": modes["run_accuracy"],
         "unknown_runs": modes["unknown_runs"],
@@ -567,6 +616,26 @@ def score_analysis(
         out[f"frame_accuracy_{m}"] = float((lm["mode"] == m).mean()) if len(lm) else np.nan
     out.update(run_share_scores(runs, truth, min_run_frames=min_run_frames))
     return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in out.items()}
+
+
+def encounter_scores(focus: pd.DataFrame, truth: pd.DataFrame) -> dict[str, float]:
+    """Paired fraction and own bundle of the cells away from others and of those in an
+    encounter (:func:`apart_from_others` at :data:`bacttrack.quality.ENCOUNTER_UM`).
+
+    ``encounter_share`` is the share of ``focus`` rows in an encounter;
+    ``paired_fraction_apart``, ``own_bundle_apart``, ``paired_fraction_encounter`` and
+    ``own_bundle_encounter`` are the two figures over each part (NaN where empty).
+    """
+    from .quality import ENCOUNTER_UM
+
+    apart = apart_from_others(focus, truth, within_um=ENCOUNTER_UM)
+    out: dict[str, float] = {"encounter_share": float(1 - apart.mean()) if len(apart) else np.nan}
+    for name, sel in (("apart", apart), ("encounter", ~apart)):
+        part = focus[sel]
+        paired = part["flag_x_um"].notna()
+        out[f"paired_fraction_{name}"] = float(paired.mean()) if len(part) else np.nan
+        out[f"own_bundle_{name}"] = own_bundle_fraction(part, truth)
+    return out
 
 
 def check_targets(scores: dict[str, float], targets: str) -> dict[str, dict]:

@@ -151,3 +151,42 @@ def test_persistent_fragments_only_while_the_cell_stays_in_view():
     truth.loc[truth["frame"].between(5, 9), "visible"] = False  # left the field meanwhile
     assert identity_switches(tracks, truth, persistent=True)["fragments"] == 0
     assert identity_switches(tracks, truth)["fragments"] == 1
+
+
+def test_encounter_split_of_paired_and_own_bundle():
+    """Cells 0 and 1 have bodies 2 µm apart (an encounter at 2.5 µm); cell 2's bundle lies
+    1 µm from cell 3's bundle though their bodies are 5.5 µm apart (an encounter too);
+    cell 4 is alone. Cell 0 carries cell 1's bundle, cell 1 is unpaired, the rest carry
+    their own: apart, 1 of 1 paired and own; in encounters 3 of 4 paired, 2 of 3 own."""
+    from bacttrack.evaluate import apart_from_others, encounter_scores
+
+    truth = pd.DataFrame(
+        {
+            "frame": 0,
+            "cell_id": [0, 1, 2, 3, 4],
+            "x_um": [10.0, 12.0, 30.0, 33.0, 60.0],
+            "y_um": [10.0, 10.0, 10.0, 14.7, 10.0],
+            "flag_x_um": [7.0, 15.0, 32.0, 32.0, 63.0],
+            "flag_y_um": [10.0, 10.0, 12.0, 13.0, 10.0],
+        }
+    )
+    t = truth.set_index("cell_id")
+    mf = pd.DataFrame(
+        {
+            "frame": 0,
+            "truth_cell": [0, 1, 2, 3, 4],
+            "tx_um": t.x_um.to_numpy(),
+            "ty_um": t.y_um.to_numpy(),
+            "tflag_x_um": t.flag_x_um.to_numpy(),
+            "tflag_y_um": t.flag_y_um.to_numpy(),
+            "flag_x_um": [15.0, np.nan, 32.0, 32.0, 63.0],
+            "flag_y_um": [10.0, np.nan, 12.0, 13.0, 10.0],
+        }
+    )
+    apart = apart_from_others(mf, truth, within_um=2.5)
+    assert apart.tolist() == [False, False, False, False, True]
+    s = encounter_scores(mf, truth)
+    assert s["encounter_share"] == pytest.approx(0.8)
+    assert s["paired_fraction_apart"] == 1.0 and s["own_bundle_apart"] == 1.0
+    assert s["paired_fraction_encounter"] == pytest.approx(0.75)
+    assert s["own_bundle_encounter"] == pytest.approx(2 / 3)

@@ -252,8 +252,10 @@ def test_suite_table_marks_misses_and_keeps_nan_out_of_json():
     r["targets"] = evaluate.check_targets(scores, "strict")
     r["pass"] = all(t["pass"] for t in r["targets"].values())
     table = format_suite_table([_no_nan(r)])
-    row = table.splitlines()[2].split()
-    assert row[4] == "0.500*" and row[5] == "0.990" and row[8] == "n/a*" and row[-1] == "NO"
+    head, row = table.splitlines()[0].split(), table.splitlines()[2].split()
+    col = dict(zip(head, row, strict=True))
+    assert col["recall"] == "0.500*" and col["paired"] == "0.990" and col["frame"] == "n/a*"
+    assert col["own_apart"] == "n/a" and row[-1] == "NO"  # no target: never starred
     assert "0 of 1 conditions" in table
     assert _no_nan(r)["scores"]["run_accuracy"] is None
 

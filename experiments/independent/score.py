@@ -38,6 +38,8 @@ FIGURES = (
     ("recall", "body_recall"),
     ("paired", "paired_fraction"),
     ("own", "own_bundle"),
+    ("own_apart", "own_bundle_apart"),
+    ("enc", "encounter_share"),
     ("frame", "frame_accuracy"),
     ("run", "run_accuracy"),
     ("id/1k", "identity_per_1000"),
