@@ -359,21 +359,41 @@ def _bundle_density(ri: np.ndarray, n_red: int, radius: float) -> float:
 # --------------------------------------------------------------------------- assignment
 
 
-def _solve_frame(ri: np.ndarray, gj: np.ndarray, gain: np.ndarray) -> np.ndarray:
-    """Indices (into the candidate arrays) of the one-to-one pairs of largest summed gain.
+def _solve_frames(
+    frame: np.ndarray, ri: np.ndarray, gj: np.ndarray, gain: np.ndarray
+) -> np.ndarray:
+    """Indices of the one-to-one pairs of largest summed gain, frame by frame.
 
-    Only candidates with gain > 0 are given; a zero entry means "not a pair", so any
-    body or bundle may stay unpaired.
+    The candidates (``gain`` > 0: a zero entry means "not a pair", so any body or bundle
+    may stay unpaired) come sorted by ``frame``; each (``ri``, ``gj``) occurs once.
+    Within a frame the matrix has a row per body and a column per bundle, in ascending
+    index order, numbered for all frames at once.
     """
-    rows, rinv = np.unique(ri, return_inverse=True)
-    cols, cinv = np.unique(gj, return_inverse=True)
-    mat = np.zeros((len(rows), len(cols)))
-    mat[rinv, cinv] = gain
-    lut = np.full(mat.shape, -1, dtype=np.int64)
-    lut[rinv, cinv] = np.arange(len(ri))
-    a, b = linear_sum_assignment(mat, maximize=True)
-    chosen = lut[a, b]
-    return chosen[(chosen >= 0) & (mat[a, b] > 0)]
+    cuts = np.flatnonzero(np.diff(frame)) + 1
+    starts = np.concatenate([[0], cuts])
+    ends = np.concatenate([cuts, [len(frame)]])
+
+    def local(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # dense numbers, contiguous within each frame, in ascending id order there
+        span = int(ids.max()) + 1
+        _, dense = np.unique(frame * span + ids, return_inverse=True)
+        first = np.minimum.reduceat(dense, starts)
+        size = np.maximum.reduceat(dense, starts) - first + 1
+        return dense - np.repeat(first, ends - starts), size
+
+    lr, n_rows = local(ri)
+    lc, n_cols = local(gj)
+    col_of = np.empty(int(n_rows.max()), dtype=np.int64)
+    chosen = []
+    for s0, s1, nr, nc in zip(starts, ends, n_rows, n_cols, strict=True):
+        r, c = lr[s0:s1], lc[s0:s1]
+        mat = np.zeros((nr, nc))
+        mat[r, c] = gain[s0:s1]
+        a, b = linear_sum_assignment(mat, maximize=True)
+        col_of[:nr] = -1
+        col_of[a] = b
+        chosen.append(s0 + np.flatnonzero(col_of[r] == c))
+    return np.concatenate(chosen)
 
 
 def assign(cand: _Candidates, ll: np.ndarray, *, min_log_ratio: float) -> np.ndarray:
@@ -389,13 +409,9 @@ def assign(cand: _Candidates, ll: np.ndarray, *, min_log_ratio: float) -> np.nda
     keep[ok[easy]] = True
     hard = ok[~easy]
     if len(hard):
-        frames = cand.frame[hard]
-        order = np.argsort(frames, kind="stable")
-        hard = hard[order]
-        cuts = np.flatnonzero(np.diff(frames[order])) + 1
-        gain = ll - min_log_ratio
-        for idx in np.split(hard, cuts):
-            keep[idx[_solve_frame(cand.ri[idx], cand.gj[idx], gain[idx])]] = True
+        hard = hard[np.argsort(cand.frame[hard], kind="stable")]
+        gain = ll[hard] - min_log_ratio
+        keep[hard[_solve_frames(cand.frame[hard], cand.ri[hard], cand.gj[hard], gain)]] = True
     return keep
 
 

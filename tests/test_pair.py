@@ -903,3 +903,35 @@ def test_a_merge_that_is_a_track_of_its_own_is_split_by_the_cells_own_brightness
     assert not out.loc[~out.frame.isin(during), "flag_split"].any()
     with pytest.raises(ValueError, match="cell_split_ratio"):
         PairParams(cell_split_ratio=0.5)
+
+
+def test_per_frame_assignment_is_the_best_one_to_one_matching():
+    """Against brute force: in each of 40 random frames (up to 3 bodies x 3 bundles, some
+    pairs missing), the chosen pairs are one-to-one and their summed gain is the largest
+    over every one-to-one subset of the candidates."""
+    import itertools
+
+    from bacttrack.pair import _solve_frames
+
+    rng = np.random.default_rng(3)
+    frame, ri, gj, gain = [], [], [], []
+    next_r = next_g = 0
+    for f in range(40):
+        nr, ng = rng.integers(1, 4, size=2)
+        for r, g in itertools.product(range(nr), range(ng)):
+            if rng.random() < 0.75:
+                frame.append(f), ri.append(next_r + r), gj.append(next_g + g)
+                gain.append(rng.uniform(0.1, 5.0))
+        next_r, next_g = next_r + nr + 2, next_g + ng + 1  # ids need not be contiguous
+    frame, ri, gj, gain = map(np.asarray, (frame, ri, gj, gain))
+    chosen = _solve_frames(frame, ri, gj, gain)
+    for f in np.unique(frame):
+        idx = np.flatnonzero(frame == f)
+        mine = [k for k in chosen if frame[k] == f]
+        assert len({ri[k] for k in mine}) == len(mine) == len({gj[k] for k in mine})
+        best = 0.0
+        for n in range(1, len(idx) + 1):
+            for sub in itertools.combinations(idx, n):
+                if len({ri[k] for k in sub}) == n == len({gj[k] for k in sub}):
+                    best = max(best, gain[list(sub)].sum())
+        assert gain[mine].sum() == pytest.approx(best)
