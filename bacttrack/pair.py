@@ -77,8 +77,9 @@ field is crowded.
    (and detected on both sides) is interpolated over the gap (``flag_interpolated``).
 8. Longer unpaired stretches of a cell, up to ``carry_gap_frames`` (a bundle merged with
    a neighbour's, lost out of focus, taken by another body), are bridged in the body's
-   frame: P on each side is turned with the body axis and blended, when the two sides
-   agree within ``carry_agree_um`` (:func:`carry_bundle`; ``flag_interpolated``, no
+   frame: P on each side is turned with the body axis (its turn between the two pairs
+   spread evenly over the gap) and blended, when the two sides agree within
+   ``carry_agree_um`` (:func:`carry_bundle`; ``flag_interpolated``, no
    ``green_track_id``). A bundle stays at its pole through a push/pull reversal, so P
    carries over while the velocity decides the mode.
 """
@@ -376,7 +377,7 @@ def _solve_frames(
     def local(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # dense numbers, contiguous within each frame, in ascending id order there
         span = int(ids.max()) + 1
-        _, dense = np.unique(frame * span + ids, return_inverse=True)
+        _, dense = np.unique(frame.astype(np.int64) * span + ids, return_inverse=True)
         first = np.minimum.reduceat(dense, starts)
         size = np.maximum.reduceat(dense, starts) - first + 1
         return dense - np.repeat(first, ends - starts), size
