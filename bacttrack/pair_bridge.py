@@ -149,9 +149,7 @@ def carry_bundle(
     at the next at a steady rate; the angles measured inside the gap are not used, as
     there the body is most often merged with a neighbour's. The gap is filled only when
     the two sides agree: P of the frame before, turned to the frame after, lies within
-    ``agree_um`` of P there (no wrapping or unwrapping, no pole change inside), or, not
-    turned, lies within ``agree_um`` of it (the cell's P unchanged while an end's body
-    axis is a merged blob's; the gap is then bridged without a turn). Filled
+    ``agree_um`` of P there (no wrapping or unwrapping, no pole change inside). Filled
     rows are marked ``flag_interpolated`` and keep an empty ``green_track_id`` (no
     detection was seen there); nothing is extrapolated past a track's first or last
     pair.
@@ -181,12 +179,7 @@ def carry_bundle(
     ok = (cell[a] == cell[b]) & (b - a > 1) & (gap <= max_gap_frames)
     turn = _axis_turn(ori[b], ori[a])
     qx, qy = _rotate(px[a], py[a], turn)
-    turned = np.hypot(qx - px[b], qy - py[b]) <= agree_um
-    # or P the same in the lab frame: the two ends' axes then disagree because one end's
-    # body is a blob of two (median 44 degrees over 3 frames, no swimmer's turn)
-    kept = ~turned & (np.hypot(px[a] - px[b], py[a] - py[b]) <= agree_um)
-    turn = np.where(kept, 0.0, turn)
-    ok &= turned | kept
+    ok &= np.hypot(qx - px[b], qy - py[b]) <= agree_um
     interp = paired["flag_interpolated"].to_numpy(bool).copy()
     for k in np.flatnonzero(ok):
         i, j = a[k], b[k]

@@ -553,48 +553,6 @@ def test_carry_turns_p_from_the_paired_ends_not_the_gaps_merged_axis():
     assert np.median(err) < 0.25 and err.max() < 0.45
 
 
-def _carry_table(p_after_um=(-2.9, 0.0)):
-    """One straight swimmer, frames 40-70, at 20 µm/s along +x with P = (-2.9, 0) µm up
-    to frame 49 and ``p_after_um`` from frame 62; frames 50-61 unpaired."""
-    frame = np.arange(40, 71)
-    x = 0.2 * frame
-    p = np.where((frame >= 62)[:, None], p_after_um, (-2.9, 0.0))
-    gap = (frame >= 50) & (frame <= 61)
-    return pd.DataFrame(
-        {
-            "cell_id": 0,
-            "frame": frame,
-            "x_um": x,
-            "y_um": 0.0,
-            "flag_x_um": np.where(gap, np.nan, x + p[:, 0]),
-            "flag_y_um": np.where(gap, np.nan, p[:, 1]),
-            "flag_interpolated": False,
-        }
-    )
-
-
-def test_carry_bridges_an_unchanged_p_when_an_end_is_a_blob():
-    """At the last pair before a 12-frame loss the body is a blob of two whose axis
-    reads 70 degrees off. Turned by that axis, P before and after disagree by 2 x 2.9 x
-    sin(35 degrees) = 3.3 µm; not turned they agree, so the gap is bridged with P as it
-    was. A bundle at the other pole after the gap (P reversed, the axis unchanged) is
-    not bridged either way."""
-    from bacttrack.pair_bridge import carry_bundle
-
-    table = _carry_table()
-    ori = np.zeros(len(table))
-    ori[table.frame.to_numpy() == 49] = 70.0
-    out = carry_bundle(table, ori, max_gap_frames=30, agree_um=1.0)
-    gap = out[out.frame.between(50, 61)]
-    assert gap["flag_interpolated"].all()
-    np.testing.assert_allclose(gap.flag_x_um - gap.x_um, -2.9, atol=1e-9)
-    np.testing.assert_allclose(gap.flag_y_um, 0.0, atol=1e-9)
-    flipped = carry_bundle(
-        _carry_table(p_after_um=(2.9, 0.0)), np.zeros(len(table)), max_gap_frames=30, agree_um=1.0
-    )
-    assert flipped.loc[flipped.frame.between(50, 61), "flag_x_um"].isna().all()
-
-
 def test_carry_stops_at_long_gaps_track_ends_and_changed_p():
     red, green, bundle = turning_cell()
     # one frame longer a gap than carry_gap_frames, and the first and last 10 frames:
