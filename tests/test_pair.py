@@ -553,6 +553,36 @@ def test_carry_turns_p_from_the_paired_ends_not_the_gaps_merged_axis():
     assert np.median(err) < 0.25 and err.max() < 0.45
 
 
+def test_carry_does_not_bridge_a_bundle_that_changed_pole():
+    """A straight swimmer's bundle is behind its body up to frame 49 and in front of it
+    from frame 62 (P reversed, the body axis unchanged): whatever lies between, the
+    cell did not carry one bundle across, so the 12 frames stay unpaired."""
+    from bacttrack.pair_bridge import carry_bundle
+
+    frame = np.arange(40, 71)
+    x = 0.2 * frame
+    p_x = np.where(frame >= 62, 2.9, -2.9)
+    gap = (frame >= 50) & (frame <= 61)
+    table = pd.DataFrame(
+        {
+            "cell_id": 0,
+            "frame": frame,
+            "x_um": x,
+            "y_um": 0.0,
+            "flag_x_um": np.where(gap, np.nan, x + p_x),
+            "flag_y_um": np.where(gap, np.nan, 0.0),
+            "flag_interpolated": False,
+        }
+    )
+    out = carry_bundle(table, np.zeros(len(table)), max_gap_frames=30, agree_um=1.0)
+    assert out.loc[gap, "flag_x_um"].isna().all()
+    assert out.loc[~gap, "flag_x_um"].notna().all()
+    # the same table with P kept: bridged (the test can fail)
+    kept = table.assign(flag_x_um=np.where(gap, np.nan, x - 2.9))
+    out = carry_bundle(kept, np.zeros(len(kept)), max_gap_frames=30, agree_um=1.0)
+    assert out.loc[gap, "flag_interpolated"].all()
+
+
 def test_carry_stops_at_long_gaps_track_ends_and_changed_p():
     red, green, bundle = turning_cell()
     # one frame longer a gap than carry_gap_frames, and the first and last 10 frames:
