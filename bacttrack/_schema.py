@@ -79,8 +79,9 @@ RUN_COLUMNS: list[str] = [
     "mode_agreement",
 ]
 #: What :func:`bacttrack.runs.split_runs` returns: the contract's columns plus the number
-#: of frames in which the cell was actually observed.
-RUN_TABLE_COLUMNS: list[str] = [*RUN_COLUMNS, "n_observed"]
+#: of frames in which the cell was actually observed, and the share of those beside
+#: another cell (an encounter).
+RUN_TABLE_COLUMNS: list[str] = [*RUN_COLUMNS, "n_observed", "encounter_fraction"]
 #: ``tracks_red.csv`` / ``tracks_green.csv``.
 TRACK_COLUMNS: list[str] = [
     "track_id",

@@ -81,7 +81,7 @@ import pandas as pd
 
 from ._schema import require_columns
 
-__all__ = ["encounter_fraction", "fragment_ends", "quality_check"]
+__all__ = ["encounter_fraction", "encounter_rows", "fragment_ends", "quality_check"]
 
 MIN_PAIRED_FRACTION = 0.6
 MAX_MEDIAN_P_UM = 3.8
@@ -144,40 +144,53 @@ def fragment_ends(
     return last.loc[inside & (last["frame"] < end), ["cell_id", "frame", "x_um", "y_um"]]
 
 
-def encounter_fraction(frames: pd.DataFrame, *, radius_um: float = ENCOUNTER_UM) -> float:
-    """Share of detected body positions with another cell's body within ``radius_um``.
+def encounter_rows(frames: pd.DataFrame, *, radius_um: float = ENCOUNTER_UM) -> np.ndarray:
+    """Which rows have another cell's detected body within ``radius_um`` of theirs.
 
     Parameters
     ----------
     frames : pandas.DataFrame
         ``cell_id, frame, x_um, y_um``; rows with ``body_interpolated`` True (no
-        detection there) are left out.
+        detection there) neither count nor are counted: they are False.
     radius_um : float
         Centre-to-centre distance (µm) that counts as an encounter.
 
     Returns
     -------
-    float
-        NaN without rows.
+    (N,) bool ndarray
+        In the order of ``frames``'s rows.
     """
     require_columns(frames, ["cell_id", "frame", "x_um", "y_um"], "frames")
-    f = frames
-    if "body_interpolated" in f:
-        f = f[~f["body_interpolated"].fillna(False).astype(bool)]
-    if not len(f):
-        return float("nan")
+    use = np.ones(len(frames), dtype=bool)
+    if "body_interpolated" in frames:
+        use = ~frames["body_interpolated"].fillna(False).to_numpy(bool)
+    xyz = np.column_stack(
+        [frames["x_um"], frames["y_um"], frames["frame"].to_numpy(float) * (2.0 * radius_um + 1.0)]
+    )  # frames far apart on a third axis: one tree, pairs within a frame only
+    use &= np.isfinite(xyz).all(axis=1)
+    hit = np.zeros(len(frames), dtype=bool)
+    idx = np.flatnonzero(use)
+    if len(idx) < 2:
+        return hit
     from scipy.spatial import cKDTree
 
-    # frames far apart on a third axis: one tree, pairs within a frame only
-    sep = 2.0 * radius_um + 1.0
-    xyz = np.column_stack([f["x_um"], f["y_um"], f["frame"].to_numpy(float) * sep])
-    ok = np.isfinite(xyz).all(axis=1)
-    pairs = cKDTree(xyz[ok]).query_pairs(radius_um, output_type="ndarray")
-    ids = f["cell_id"].to_numpy()[ok]
+    pairs = cKDTree(xyz[idx]).query_pairs(radius_um, output_type="ndarray")
+    ids = frames["cell_id"].to_numpy()[idx]
     pairs = pairs[ids[pairs[:, 0]] != ids[pairs[:, 1]]]
-    hit = np.zeros(int(ok.sum()), bool)
-    hit[pairs.ravel()] = True
-    return float(hit.mean())
+    hit[idx[pairs.ravel()]] = True
+    return hit
+
+
+def encounter_fraction(frames: pd.DataFrame, *, radius_um: float = ENCOUNTER_UM) -> float:
+    """Share of detected body positions with another cell's body within ``radius_um``
+    (:func:`encounter_rows` over the rows with a detected body); NaN without rows."""
+    require_columns(frames, ["cell_id", "frame", "x_um", "y_um"], "frames")
+    use = np.isfinite(frames[["x_um", "y_um"]].to_numpy(float)).all(axis=1)
+    if "body_interpolated" in frames:
+        use &= ~frames["body_interpolated"].fillna(False).to_numpy(bool)
+    if not use.any():
+        return float("nan")
+    return float(encounter_rows(frames, radius_um=radius_um)[use].mean())
 
 
 def _share(mask: pd.Series, among: pd.Series) -> float:

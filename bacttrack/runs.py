@@ -40,7 +40,9 @@ Each run is then labelled with the majority of its frames' labels other than ``u
 ``mode_agreement`` is the fraction of its observed frames whose per-frame mode equals the run
 label. ``n_frames = end_frame - start_frame + 1`` (frames spanned, including short gaps;
 ``n_observed`` counts the rows whose body was detected, not ``body_interpolated`` over a
-gap of its track; ``mode_agreement`` is over those), ``duration_s = n_frames / fps``,
+gap of its track; ``mode_agreement`` is over those, and so is ``encounter_fraction``, the
+share with another cell's body within 2.5 µm: :func:`bacttrack.quality.encounter_rows`),
+``duration_s = n_frames / fps``,
 ``speed_um_s`` is the mean per-frame speed. Runs with ``n_frames < min_run_frames`` are
 dropped and their frames get an empty ``run_id``. Run ids are 0..n-1 in order of
 ``cell_id, start_frame``.
@@ -55,6 +57,7 @@ from ._schema import MODES, require_columns, shifted_rows
 from ._schema import RUN_TABLE_COLUMNS as RUN_COLUMNS
 from .modes import RUN_CUT_COLUMN
 from .params import RunParams
+from .quality import encounter_rows
 
 _UNKNOWN = MODES.index("unknown")
 _PASSIVE = MODES.index("passive")
@@ -286,6 +289,7 @@ def _run_table(
     fps: float,
     min_known: int = 1,
     observed: np.ndarray | None = None,
+    encounter: np.ndarray | None = None,
 ) -> pd.DataFrame:
     n_runs = int(run.max()) + 1
     counts = np.zeros((n_runs, len(MODES)), dtype=np.int64)
@@ -299,6 +303,12 @@ def _run_table(
         seen = np.zeros_like(counts)
         np.add.at(seen, (run[observed], codes[observed]), 1)
     n_obs = seen.sum(axis=1)
+    met = np.full(n_runs, np.nan)
+    if encounter is not None:
+        hit = encounter if observed is None else encounter & observed
+        met = np.bincount(run, weights=hit.astype(float), minlength=n_runs)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            met = np.where(n_obs > 0, met / n_obs, np.nan)
     good = np.isfinite(speed)
     sp_sum = np.bincount(run, weights=np.where(good, speed, 0.0), minlength=n_runs)
     sp_n = np.bincount(run, weights=good.astype(float), minlength=n_runs)
@@ -321,12 +331,14 @@ def _run_table(
             "speed_um_s": speed_mean,
             "mode_agreement": seen[np.arange(n_runs), label] / np.maximum(n_obs, 1),
             "n_observed": n_obs,
+            "encounter_fraction": met,
         }
     )
 
 
 def _empty_runs() -> pd.DataFrame:
     dtypes = {"mode": "str", "duration_s": float, "speed_um_s": float, "mode_agreement": float}
+    dtypes["encounter_fraction"] = float
     return pd.DataFrame({c: pd.Series(dtype=dtypes.get(c, np.int64)) for c in RUN_COLUMNS})
 
 
@@ -350,7 +362,7 @@ def split_runs(
     (pandas.DataFrame, pandas.DataFrame)
         ``frames`` (same row order) with ``run_id`` (Int64, <NA> outside kept runs), and the
         runs table (``run_id, cell_id, mode, start_frame, end_frame, n_frames, duration_s,
-        speed_um_s, mode_agreement, n_observed``).
+        speed_um_s, mode_agreement, n_observed, encounter_fraction``).
     """
     require_columns(frames, ["cell_id", "frame", "vx_um_s", "vy_um_s", "mode"], "frames")
     if len(frames) == 0:
@@ -369,6 +381,9 @@ def split_runs(
     observed = None
     if "body_interpolated" in f:
         observed = ~f["body_interpolated"].fillna(False).to_numpy(bool)
+    # how much of the run the cell spent beside another (the self-check's encounter):
+    # where the suite's pairing and identity errors are
+    encounter = encounter_rows(f) if {"x_um", "y_um"} <= set(f.columns) else None
 
     new_cell = np.r_[True, cell[1:] != cell[:-1]]
     gap = np.r_[False, np.diff(frame) - 1 > params.max_gap_frames]
@@ -400,6 +415,7 @@ def split_runs(
             fps=fps,
             min_known=params.min_labelled_frames,
             observed=observed,
+            encounter=encounter,
         )
 
     run = np.cumsum(is_start) - 1

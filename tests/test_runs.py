@@ -363,3 +363,24 @@ def test_no_brief_reversals_in_straight_noisy_swimmers():
             )
         )
     assert _reversals(pd.concat(parts, ignore_index=True)) == ([], [])
+
+
+def test_run_records_the_share_of_its_frames_beside_another_cell():
+    """Cell 0 swims 40 frames along y = 0; cell 1 sits 2 µm from its path's frames 10-19
+    (within the 2.5 µm of an encounter) and 10 µm away otherwise, and its body is
+    interpolated in frames 15-19, where it neither counts nor is counted. Cell 0's run:
+    5 of its 40 observed frames are in an encounter; cell 1's run: 5 of its 35."""
+    n = 40
+    a = labelled(["push"] * n).assign(x_um=0.5 * np.arange(n), y_um=0.0)
+    near = (np.arange(n) >= 10) & (np.arange(n) < 20)
+    b = labelled(["push"] * n, cell=1).assign(
+        x_um=0.5 * np.arange(n), y_um=np.where(near, 2.0, 10.0)
+    )
+    b["body_interpolated"] = (np.arange(n) >= 15) & (np.arange(n) < 20)
+    a["body_interpolated"] = False
+    _, runs = split_runs(pd.concat([a, b], ignore_index=True), fps=FPS, params=PARAMS)
+    frac = runs.set_index("cell_id")["encounter_fraction"]
+    assert frac[0] == pytest.approx(5 / 40) and frac[1] == pytest.approx(5 / 35)
+    # without positions there is nothing to say
+    _, runs = split_runs(labelled(["push"] * n), fps=FPS, params=PARAMS)
+    assert runs["encounter_fraction"].isna().all()
