@@ -362,7 +362,7 @@ def apart_from_others(mf: pd.DataFrame, truth: pd.DataFrame, *, within_um: float
         In the order of ``mf``'s rows.
     """
     out = np.zeros(len(mf), dtype=bool)
-    pos = {f: i for f, i in mf.groupby("frame").indices.items()}
+    pos = mf.groupby("frame").indices
     for frame, t in truth.groupby("frame"):
         rows = pos.get(frame)
         if rows is None:

@@ -144,6 +144,14 @@ def fragment_ends(
     return last.loc[inside & (last["frame"] < end), ["cell_id", "frame", "x_um", "y_um"]]
 
 
+def _detected(frames: pd.DataFrame) -> np.ndarray:
+    """Rows with a body position that was detected (finite, not ``body_interpolated``)."""
+    use = np.isfinite(frames[["x_um", "y_um"]].to_numpy(float)).all(axis=1)
+    if "body_interpolated" in frames:
+        use &= ~frames["body_interpolated"].fillna(False).to_numpy(bool)
+    return use
+
+
 def encounter_rows(frames: pd.DataFrame, *, radius_um: float = ENCOUNTER_UM) -> np.ndarray:
     """Which rows have another cell's detected body within ``radius_um`` of theirs.
 
@@ -161,15 +169,11 @@ def encounter_rows(frames: pd.DataFrame, *, radius_um: float = ENCOUNTER_UM) -> 
         In the order of ``frames``'s rows.
     """
     require_columns(frames, ["cell_id", "frame", "x_um", "y_um"], "frames")
-    use = np.ones(len(frames), dtype=bool)
-    if "body_interpolated" in frames:
-        use = ~frames["body_interpolated"].fillna(False).to_numpy(bool)
     xyz = np.column_stack(
         [frames["x_um"], frames["y_um"], frames["frame"].to_numpy(float) * (2.0 * radius_um + 1.0)]
     )  # frames far apart on a third axis: one tree, pairs within a frame only
-    use &= np.isfinite(xyz).all(axis=1)
     hit = np.zeros(len(frames), dtype=bool)
-    idx = np.flatnonzero(use)
+    idx = np.flatnonzero(_detected(frames) & np.isfinite(xyz[:, 2]))
     if len(idx) < 2:
         return hit
     from scipy.spatial import cKDTree
@@ -185,9 +189,7 @@ def encounter_fraction(frames: pd.DataFrame, *, radius_um: float = ENCOUNTER_UM)
     """Share of detected body positions with another cell's body within ``radius_um``
     (:func:`encounter_rows` over the rows with a detected body); NaN without rows."""
     require_columns(frames, ["cell_id", "frame", "x_um", "y_um"], "frames")
-    use = np.isfinite(frames[["x_um", "y_um"]].to_numpy(float)).all(axis=1)
-    if "body_interpolated" in frames:
-        use &= ~frames["body_interpolated"].fillna(False).to_numpy(bool)
+    use = _detected(frames)
     if not use.any():
         return float("nan")
     return float(encounter_rows(frames, radius_um=radius_um)[use].mean())

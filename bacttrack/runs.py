@@ -338,7 +338,7 @@ def _run_table(
 
 def _empty_runs() -> pd.DataFrame:
     dtypes = {"mode": "str", "duration_s": float, "speed_um_s": float, "mode_agreement": float}
-    dtypes["encounter_fraction"] = float
+    dtypes |= {"encounter_fraction": float}
     return pd.DataFrame({c: pd.Series(dtype=dtypes.get(c, np.int64)) for c in RUN_COLUMNS})
 
 
