@@ -53,7 +53,7 @@ from .gaps import (
     close_gaps_lap,
     close_long_gaps,
 )
-from .params import LinkParams
+from .params import DEFAULT_FPS, LinkParams
 
 __all__ = ["TRACK_COLUMNS", "empty_tracks", "link_channel"]
 
@@ -195,6 +195,7 @@ def _link_in_frame(
                 distance_um=params.crossing_distance_um,
                 fit_frames=params.gap_fit_frames,
                 fps=fps,
+                cut_um=merge_cut_um(params.crossing_distance_um, fps),
             )
         linked = close_gaps_lap(linked, params=params, fps=fps).drop(columns="_orig")
         linked = bridge_merges(
@@ -232,23 +233,47 @@ def _blobs(df: pd.DataFrame, factor: float) -> np.ndarray:
 # --------------------------------------------------------------------------- crossings
 
 
+#: a cell's swimming speed (µm/s) for how far it moves between frames: a little above the
+#: paper's fastest mean, 25.8 µm/s in push mode (Table S4)
+SWIM_SPEED_UM_S = 30.0
+
+
+def merge_cut_um(distance_um: float, fps: float, *, reference_fps: float = DEFAULT_FPS) -> float:
+    """How far from a track's end (start) another track's detection one frame later
+    (earlier) may lie for the track to be cut there (:func:`_merge_cuts`).
+
+    ``distance_um`` at ``reference_fps``; at a lower frame rate the cell swims further in
+    the frame between, ``SWIM_SPEED_UM_S * (1 / fps - 1 / reference_fps)`` more (0.3 µm
+    at 50 frames/s). A higher frame rate keeps ``distance_um``: the blob of two cells, not
+    the step, sets it there.
+    """
+    return distance_um + SWIM_SPEED_UM_S * max(0.0, 1.0 / fps - 1.0 / reference_fps)
+
+
 def cut_crossings(
-    linked: pd.DataFrame, *, distance_um: float, fit_frames: int = 6, fps: float = 100.0
+    linked: pd.DataFrame,
+    *,
+    distance_um: float,
+    fit_frames: int = 6,
+    fps: float = 100.0,
+    cut_um: float | None = None,
 ) -> pd.DataFrame:
     """Resolve close encounters, then cut tracks running through merges.
 
     ``linked`` has ``particle, frame, _x, _y`` (and optionally ``intensity``,
     ``area_px``, ``orientation_deg``). An encounter is a run of frames in which two
     tracks are closer than ``distance_um`` (:func:`resolve_encounters`). A track that
-    goes on where another one ends or starts (two touching cells seen as one blob) is
-    cut there, for the gap closing to decide who continues (:func:`_merge_cuts`).
+    goes on where another one ends or starts (two touching cells seen as one blob), its
+    detection one frame later (earlier) within ``cut_um`` of the end (start; default
+    ``distance_um``, see :func:`merge_cut_um`), is cut there, for the gap closing to
+    decide who continues (:func:`_merge_cuts`).
     """
     if len(linked) < 2:
         return linked
     df = resolve_encounters(
         linked.reset_index(drop=True), distance_um=distance_um, fit_frames=fit_frames, fps=fps
     )
-    cuts = _merge_cuts(df, distance_um).drop_duplicates()
+    cuts = _merge_cuts(df, distance_um if cut_um is None else cut_um).drop_duplicates()
     if not len(cuts):
         return df
     return _apply_cuts(df, cuts.astype(np.int64))

@@ -517,3 +517,95 @@ def test_merge_bridge_allows_a_cell_to_reverse_inside_the_blob(seed, monkeypatch
         cells.groupby("particle").truth.nunique().max() > 1
         or cells.groupby("truth").particle.nunique().max() > 1
     )
+
+
+def _crossing_at_50fps(rng, *, reverse: bool = True):
+    """Two cells crossing at about 85 degrees at 50 frames/s (0.5-0.7 µm per frame), one
+    blob for frames 39-41 whose centre lies 0.5-0.9 µm from either cell, cell 1 reversing
+    as they part when ``reverse``. Modelled on a crossing in a scene of the independent
+    generator (experiments/independent, fps50 seed 1, cells 7 and 9)."""
+    fps = 50.0
+    f = np.arange(20, 62)
+    t = (f - 35) / fps
+    ax, ay = 21.64 + 20.3 * t, 25.19 + 17.5 * t
+    bx, by = 25.74 - 25.7 * t, 23.21 + 24.4 * t
+    if reverse:  # half a frame before frame 42 it turns back the way it came
+        tr = (41.5 - 35) / fps
+        back = f >= 42
+        bx[back] = 25.74 - 25.7 * tr + 26.9 * (t[back] - tr)
+        by[back] = 23.21 + 24.4 * tr - 23.3 * (t[back] - tr)
+    touch = (f >= 39) & (f <= 41)
+    parts = []
+    for truth, x, y, inten, deg in ((0, ax, ay, 4000.0, 40.0), (1, bx, by, 5200.0, -43.0)):
+        parts.append(
+            pd.DataFrame(
+                {
+                    "frame": f[~touch],
+                    "x_um": x[~touch] + rng.normal(0, 0.03, (~touch).sum()),
+                    "y_um": y[~touch] + rng.normal(0, 0.03, (~touch).sum()),
+                    "intensity": inten * rng.uniform(0.9, 1.1, (~touch).sum()),
+                    "area_px": 400,
+                    "orientation_deg": deg,
+                    "truth": truth,
+                }
+            )
+        )
+    parts.append(
+        pd.DataFrame(
+            {
+                "frame": f[touch],
+                "x_um": [23.51, 23.36, 23.25],
+                "y_um": [25.68, 26.16, 26.60],
+                "intensity": 1.8 * 4600.0,
+                "area_px": 680,
+                "orientation_deg": [-69.0, 70.0, 37.0],
+                "truth": -1,
+            }
+        )
+    )
+    for k in range(5):  # cells elsewhere, with no common motion between them
+        parts.append(_path((8.0 * k, 5.0), (0.0, 7.5 * (k - 2)), f, truth=10 + k, rng=rng))
+    d = pd.concat(parts, ignore_index=True)
+    # detections beside the blob as in the scene: the ended track lies 1.3 µm from it
+    for truth, frame, x, y in ((0, 38, 22.83, 26.13), (1, 38, 24.30, 24.62), (0, 42, 24.49, 27.60)):
+        d.loc[(d.truth == truth) & (d.frame == frame), ["x_um", "y_um"]] = (x, y)
+    d["x_px"], d["y_px"] = d["x_um"] / 0.1083, d["y_um"] / 0.1083
+    return d, fps
+
+
+def _frame_to_frame_as_in_the_scene(df, search_range, memory):
+    """The frame-to-frame links the scene got: the first cell's track runs into the blob
+    (its centre 0.8 µm from that cell, 1.2 µm from the other) and on into the cell that
+    reversed; the other cell's track ends before the blob; the first cell leaves it on a
+    new track."""
+    f, truth = df["frame"].to_numpy(), df["truth"].to_numpy()
+    part = np.where(truth >= 10, truth, 0)
+    part[(truth == 1) & (f <= 38)] = 1
+    part[(truth == 0) & (f >= 42)] = 2
+    return df.assign(particle=part)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_crossing_at_50_fps_is_cut_where_a_track_ends_beside_the_blob(seed, monkeypatch):
+    """At 50 frames/s a cell swims twice as far between frames as at 100, so the track
+    that ends where two crossing cells become one blob lies 1.2-1.3 µm from the blob in
+    the next frame. The cut radius grows by that step (``merge_cut_um``): the carrier is
+    cut there and gap closing gives the first cell its own exit; the cell that reversed
+    keeps the blob's track (its first stretch is left a fragment: one identity error).
+    With the 100 frames/s radius the carrier runs on into the cell that reversed, and gap
+    closing joins the ended track to the first cell's exit: two swaps."""
+    import bacttrack.link as link
+
+    assert link.merge_cut_um(1.2, 50.0) == pytest.approx(1.5)
+    assert link.merge_cut_um(1.2, 100.0) == link.merge_cut_um(1.2, 200.0) == 1.2
+    d, fps = _crossing_at_50fps(np.random.default_rng(seed))
+    monkeypatch.setattr(link, "_link", _frame_to_frame_as_in_the_scene)
+    params = LinkParams()
+    trk = link_channel(d, params=params, fps=fps, drift_um_s=None, merged_factor=1.4)
+    cells = trk[trk.truth >= 0]
+    assert cells.groupby("track_id").truth.nunique().max() == 1
+    assert cells[cells.truth == 0].track_id.nunique() == 1
+    monkeypatch.setattr(link, "SWIM_SPEED_UM_S", 0.0)  # the 100 frames/s radius
+    old = link_channel(d, params=params, fps=fps, drift_um_s=None, merged_factor=1.4)
+    cells = old[old.truth >= 0]
+    assert cells.groupby("track_id").truth.nunique().max() > 1
