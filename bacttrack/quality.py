@@ -29,8 +29,8 @@ Chosen from the validation suite's 16 conditions (:mod:`bacttrack.synth.conditio
   1-4 % in the sparse-to-ordinary strict conditions, 5 % with touching cells, 7 % at 60
   and 11 % at 120 cells per 512² -> ``MAX_INTERPOLATED_FRACTION`` = 0.12;
 - the frame rate: the suite draws its scenes at 50, 100 and 200 frames/s
-  (``VALIDATED_FPS``); at 25 frames/s its baseline had 18 identity changes per 1000
-  cell-frames (0.8 at 100).
+  (``VALIDATED_FPS``); at 25 frames/s its baseline has 4-12 identity changes per 1000
+  cell-frames (seeds 0-2, 0.2.0.dev25; 0.0-0.8 at 100).
 
 - encounters: the share of detected body positions with another cell's body centre
   within ``ENCOUNTER_UM`` = 2.5 µm (just over a body length: touching, overlapping or
@@ -315,7 +315,7 @@ def _warnings(f: dict[str, Any]) -> list[str]:
             f"({lo:g}-{hi:g}); "
             + (
                 "cells move far between frames, so identity and frame labels are less "
-                "certain (25 frames/s: 18 identity changes per 1000 cell-frames)"
+                "certain (25 frames/s: 4-12 identity changes per 1000 cell-frames)"
                 if fps < lo
                 else "the durations scaled to it are untested (bacttrack.frame_rate)"
             )
