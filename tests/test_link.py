@@ -519,21 +519,20 @@ def test_merge_bridge_allows_a_cell_to_reverse_inside_the_blob(seed, monkeypatch
     )
 
 
-def _crossing_at_50fps(rng, *, reverse: bool = True):
+def _crossing_at_50fps(rng):
     """Two cells crossing at about 85 degrees at 50 frames/s (0.5-0.7 µm per frame), one
     blob for frames 39-41 whose centre lies 0.5-0.9 µm from either cell, cell 1 reversing
-    as they part when ``reverse``. Modelled on a crossing in a scene of the independent
-    generator (experiments/independent, fps50 seed 1, cells 7 and 9)."""
+    as they part. Modelled on a crossing in a scene of the independent generator
+    (experiments/independent, fps50 seed 1, cells 7 and 9)."""
     fps = 50.0
     f = np.arange(20, 62)
     t = (f - 35) / fps
     ax, ay = 21.64 + 20.3 * t, 25.19 + 17.5 * t
     bx, by = 25.74 - 25.7 * t, 23.21 + 24.4 * t
-    if reverse:  # half a frame before frame 42 it turns back the way it came
-        tr = (41.5 - 35) / fps
-        back = f >= 42
-        bx[back] = 25.74 - 25.7 * tr + 26.9 * (t[back] - tr)
-        by[back] = 23.21 + 24.4 * tr - 23.3 * (t[back] - tr)
+    tr = (41.5 - 35) / fps  # half a frame before frame 42 cell 1 turns back
+    back = f >= 42
+    bx[back] = 25.74 - 25.7 * tr + 26.9 * (t[back] - tr)
+    by[back] = 23.21 + 24.4 * tr - 23.3 * (t[back] - tr)
     touch = (f >= 39) & (f <= 41)
     parts = []
     for truth, x, y, inten, deg in ((0, ax, ay, 4000.0, 40.0), (1, bx, by, 5200.0, -43.0)):
@@ -575,7 +574,7 @@ def _crossing_at_50fps(rng, *, reverse: bool = True):
 
 def _frame_to_frame_as_in_the_scene(df, search_range, memory):
     """The frame-to-frame links the scene got: the first cell's track runs into the blob
-    (its centre 0.8 µm from that cell, 1.2 µm from the other) and on into the cell that
+    (its centre 0.8 µm from that cell, 1.3 µm from the other) and on into the cell that
     reversed; the other cell's track ends before the blob; the first cell leaves it on a
     new track."""
     f, truth = df["frame"].to_numpy(), df["truth"].to_numpy()
